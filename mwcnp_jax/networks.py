@@ -1,0 +1,102 @@
+"""Flax modules: the Gaussian meta-policy, the learned pseudo-advantage and the CNP's encoder and
+decoder. Each acts on one unbatched example (or any leading batch shape); callers add ``vmap``.
+Pure helpers below the modules turn parameter pytrees into log-probabilities and samples.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Callable, Sequence
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+
+ACTIVATIONS: dict[str, Callable[[jax.Array], jax.Array]] = {
+    "tanh": jnp.tanh,
+    "relu": nn.relu,
+    "identity": lambda x: x,
+}
+
+
+class MLP(nn.Module):
+    """Dense layers with ``activation`` between them and a linear output of ``out_dim``."""
+
+    hidden: Sequence[int]
+    out_dim: int
+    activation: str = "tanh"
+    kernel_init: Callable = nn.initializers.lecun_normal()
+
+    @nn.compact
+    def __call__(self, x: jax.Array) -> jax.Array:
+        act = ACTIVATIONS[self.activation]
+        for width in self.hidden:
+            x = act(nn.Dense(width, kernel_init=self.kernel_init)(x))
+        return nn.Dense(self.out_dim, kernel_init=self.kernel_init)(x)
+
+
+# NoRML's policy and advantage weights: truncated normal (std 0.1), zero biases.
+NORML_INIT = nn.initializers.truncated_normal(stddev=0.1)
+
+
+class GaussianPolicy(nn.Module):
+    """Diagonal Gaussian policy: an MLP mean (unsquashed) and one learned log-std per action.
+
+    ``__call__(obs [..., obs_dim]) -> (mean [..., act_dim], log_std [act_dim])``.
+    """
+
+    act_dim: int
+    hidden: Sequence[int] = (50, 50)
+    activation: str = "tanh"
+    log_std_init: float = -0.75
+
+    @nn.compact
+    def __call__(self, obs: jax.Array) -> tuple[jax.Array, jax.Array]:
+        mean = MLP(self.hidden, self.act_dim, self.activation, NORML_INIT)(obs)
+        log_std = self.param(
+            "log_std", nn.initializers.constant(self.log_std_init), (self.act_dim,)
+        )
+        return mean, log_std
+
+
+class PseudoAdvantage(nn.Module):
+    """NoRML's learned advantage ``A_psi(s, a, s') -> []`` (leading batch shapes allowed)."""
+
+    hidden: Sequence[int] = (50, 50)
+    activation: str = "tanh"
+
+    @nn.compact
+    def __call__(self, obs: jax.Array, action: jax.Array, next_obs: jax.Array) -> jax.Array:
+        x = jnp.concatenate([next_obs, obs, action], axis=-1)
+        return MLP(self.hidden, 1, self.activation, NORML_INIT)(x)[..., 0]
+
+
+class CNPEncoder(nn.Module):
+    """CNP encoder ``g(s, a, s') -> r [latent_dim]`` (ReLU MLP)."""
+
+    hidden: Sequence[int] = (128, 128, 128)
+    latent_dim: int = 128
+
+    @nn.compact
+    def __call__(self, obs, action, next_obs) -> jax.Array:
+        x = jnp.concatenate([obs, action, next_obs], axis=-1)
+        return MLP(self.hidden, self.latent_dim, "relu")(x)
+
+
+class CNPDecoder(nn.Module):
+    """CNP decoder ``f([s, a] ++ r) -> (mu [obs_dim], sigma_raw [obs_dim])`` (ReLU MLP)."""
+
+    obs_dim: int
+    hidden: Sequence[int] = (128, 128)
+
+    @nn.compact
+    def __call__(self, obs, action, latent) -> tuple[jax.Array, jax.Array]:
+        x = jnp.concatenate([obs, action, latent], axis=-1)
+        out = MLP(self.hidden, 2 * self.obs_dim, "relu")(x)
+        return out[..., : self.obs_dim], out[..., self.obs_dim :]
+
+
+def gaussian_log_prob(mean: jax.Array, log_std: jax.Array, x: jax.Array) -> jax.Array:
+    """Log density of a diagonal Gaussian, summed over the last axis -> ``x.shape[:-1]``."""
+    z = (x - mean) * jnp.exp(-log_std)
+    return jnp.sum(-0.5 * z**2 - log_std - 0.5 * math.log(2 * math.pi), axis=-1)

@@ -1,0 +1,378 @@
+"""NoRML: MAML with a learned pseudo-advantage, and the MAML / domain-randomisation variants.
+
+One code path serves three variants (``NormlConfig.variant``):
+
+* ``norml``: inner step on ``-mean(log pi(a|s) * A_psi(s, a, s'))``; the inner batch's rewards
+  are never read.
+* ``maml``: the same step with the real advantage (discounted return minus a linear baseline).
+* ``dr``: no inner step (``theta' = theta``), plain policy gradient on the batch.
+
+The inner step is ``theta' = theta - alpha * grad L_in + e``; ``alpha`` is a fixed scalar or a
+learned per-parameter tree (Meta-SGD) and ``e`` a learned offset. The outer loss differentiates
+through the inner gradient (second order), which is the only way ``psi``, ``alpha`` and ``e``
+receive gradients. Rollout data enters every loss as a constant: the outer loss is a score-function
+(REINFORCE) estimator, so its samples are collected first and passed in.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import optax
+from flax import struct
+
+from mwcnp_jax.envs.base import Environment
+from mwcnp_jax.networks import GaussianPolicy, PseudoAdvantage, gaussian_log_prob
+from mwcnp_jax.rollout import Transition, batched_real_rollouts, episode_return
+
+VARIANTS = ("norml", "maml", "dr")
+
+
+@dataclasses.dataclass(frozen=True)
+class NormlConfig:
+    """Static NoRML hyperparameters (defaults: the reference point-agent NORML config)."""
+
+    variant: str = "norml"
+    gamma: float = 0.9
+    inner_lr: float = 10.0
+    learn_inner_lr: bool = False
+    use_offset: bool = True
+    outer_lr: float = 6e-3
+    log_std_init: float = -0.75
+    n_iterations: int = 1000
+    tasks_per_iteration: int = 10
+    rollouts_per_task: int = 25
+    policy_hidden: tuple[int, ...] = (50, 50)
+    policy_activation: str = "tanh"
+    advantage_hidden: tuple[int, ...] = (50, 50)
+    advantage_activation: str = "tanh"
+    baseline_ridge: float = 1e-5
+    whiten_advantages: bool = False
+    max_grad_norm: float = 0.0  # 0 disables clipping
+    log_rollouts_per_phase: int = 0  # rollouts per phase kept in the dataset log; 0 keeps all
+
+    def __post_init__(self):
+        if self.variant not in VARIANTS:
+            raise ValueError(f"unknown NoRML variant {self.variant!r}; choose one of {VARIANTS}")
+        for name in ("n_iterations", "tasks_per_iteration", "rollouts_per_task"):
+            if getattr(self, name) <= 0:
+                raise ValueError(f"{name} must be positive, got {getattr(self, name)}")
+        if self.log_rollouts_per_phase < 0 or self.log_rollouts_per_phase > self.rollouts_per_task:
+            raise ValueError(
+                f"log_rollouts_per_phase must be in [0, rollouts_per_task={self.rollouts_per_task}]"
+                f", got {self.log_rollouts_per_phase}"
+            )
+
+    @property
+    def logged_rollouts_per_phase(self) -> int:
+        return self.log_rollouts_per_phase or self.rollouts_per_task
+
+
+# The reference configurations (google-research/norml), keyed "<env>_<variant>".
+REFERENCE_CONFIGS: dict[str, NormlConfig] = {
+    "point_norml": NormlConfig(),
+    "point_maml": NormlConfig(
+        variant="maml", inner_lr=0.02, learn_inner_lr=True, outer_lr=7e-3, log_std_init=-3.0,
+        use_offset=False,
+    ),
+    "cartpole_norml": NormlConfig(
+        gamma=0.97, inner_lr=7e-4, learn_inner_lr=True, outer_lr=3e-4, log_std_init=-3.5,
+    ),
+    "cartpole_maml": NormlConfig(
+        variant="maml", gamma=0.97, inner_lr=1e-2, learn_inner_lr=True, outer_lr=1e-2,
+        log_std_init=-0.5, use_offset=False,
+    ),
+    "cartpole_dr": NormlConfig(
+        variant="dr", gamma=0.97, inner_lr=0.0, outer_lr=2e-4, log_std_init=-4.0, use_offset=False,
+    ),
+}
+
+
+@struct.dataclass
+class MetaParams:
+    """Everything meta-learned: ``theta`` (policy), ``psi`` (advantage), ``alpha``, ``e``."""
+
+    policy: dict
+    advantage: dict
+    inner_lr: jax.Array | dict  # [] when fixed, a tree like ``policy`` when learned
+    offset: dict  # a tree like ``policy``; zero and unused unless ``use_offset``
+
+
+@struct.dataclass
+class MetaTrainState:
+    params: MetaParams
+    opt_state: optax.OptState
+    iteration: jax.Array  # [] int32
+    skipped_updates: jax.Array  # [] int32: updates dropped for a non-finite gradient
+
+
+class TaskBatchLog(NamedTuple):
+    """The transitions one meta-iteration logs, grouped per task: ``[tasks, R, T, ...]``.
+
+    ``R`` is both phases' logged rollouts (pre-update ones first).
+    """
+
+    obs: jax.Array
+    action: jax.Array
+    next_obs: jax.Array
+    mask: jax.Array
+    task_id: jax.Array  # [tasks] int32
+
+
+@dataclasses.dataclass(frozen=True)
+class Networks:
+    """The two NoRML modules for one environment and config."""
+
+    policy: GaussianPolicy
+    advantage: PseudoAdvantage
+
+    def log_prob(self, policy_params, obs: jax.Array, action: jax.Array) -> jax.Array:
+        """``log pi(a|s)`` for ``obs [..., obs_dim]``, ``action [..., act_dim]`` -> ``[...]``."""
+        mean, log_std = self.policy.apply(policy_params, obs)
+        return gaussian_log_prob(mean, log_std, action)
+
+    def act_fn(self, policy_params):
+        """The stochastic policy as ``(key, obs [obs_dim]) -> action [act_dim]``."""
+
+        def act(key, obs):
+            mean, log_std = self.policy.apply(policy_params, obs)
+            return mean + jnp.exp(log_std) * jax.random.normal(key, mean.shape, mean.dtype)
+
+        return act
+
+    def pseudo_advantage(self, advantage_params, batch: Transition) -> jax.Array:
+        """``A_psi(s, a, s')`` of every transition -> ``batch.reward.shape``."""
+        return self.advantage.apply(advantage_params, batch.obs, batch.action, batch.next_obs)
+
+
+def make_networks(env: Environment, cfg: NormlConfig) -> Networks:
+    return Networks(
+        policy=GaussianPolicy(
+            env.act_dim, cfg.policy_hidden, cfg.policy_activation, cfg.log_std_init
+        ),
+        advantage=PseudoAdvantage(cfg.advantage_hidden, cfg.advantage_activation),
+    )
+
+
+def init_meta_params(key: jax.Array, env: Environment, cfg: NormlConfig) -> MetaParams:
+    nets = make_networks(env, cfg)
+    policy_key, advantage_key = jax.random.split(key)
+    obs = jnp.zeros(env.obs_dim)
+    action = jnp.zeros(env.act_dim)
+    policy = nets.policy.init(policy_key, obs)
+    advantage = nets.advantage.init(advantage_key, obs, action, obs)
+    zeros = jax.tree_util.tree_map(jnp.zeros_like, policy)
+    if cfg.learn_inner_lr:
+        inner_lr = jax.tree_util.tree_map(lambda p: jnp.full_like(p, cfg.inner_lr), policy)
+    else:
+        inner_lr = jnp.asarray(cfg.inner_lr, jnp.float32)
+    return MetaParams(policy, advantage, inner_lr, zeros)
+
+
+def masked_mean(values: jax.Array, mask: jax.Array) -> jax.Array:
+    """Mean of ``values`` over entries where ``mask``; 0 when nothing is masked in."""
+    total = jnp.sum(jnp.where(mask, values, 0.0))
+    return total / jnp.maximum(jnp.sum(mask), 1)
+
+
+def discounted_returns(rewards: jax.Array, mask: jax.Array, gamma: float) -> jax.Array:
+    """Reward-to-go ``G_t = r_t + gamma G_{t+1}`` over valid steps, ``[..., T] -> [..., T]``."""
+    rewards = jnp.where(mask, rewards, 0.0)
+
+    def body(future, reward):
+        value = reward + gamma * future
+        return value, value
+
+    moved = jnp.moveaxis(rewards, -1, 0)
+    _, returns = jax.lax.scan(body, jnp.zeros(moved.shape[1:]), moved, reverse=True)
+    return jnp.moveaxis(returns, 0, -1)
+
+
+def baseline_features(obs: jax.Array, horizon: int) -> jax.Array:
+    """``[s, s^2, s^3, t/L, (t/L)^2, (t/L)^3, 1]`` for ``obs [R, T, d]`` -> ``[R, T, 3d + 4]``."""
+    n_rollouts, length = obs.shape[:2]
+    time = jnp.broadcast_to(jnp.arange(length, dtype=obs.dtype) / horizon, (n_rollouts, length))
+    time = time[..., None]
+    return jnp.concatenate(
+        [obs, obs**2, obs**3, time, time**2, time**3, jnp.ones_like(time)], axis=-1
+    )
+
+
+def linear_baseline(
+    obs: jax.Array, returns: jax.Array, mask: jax.Array, horizon: int, ridge: float
+) -> jax.Array:
+    """Ridge-regression value baseline fitted to one task's rollouts.
+
+    ``obs [R, T, d]``, ``returns, mask [R, T]`` -> baseline values ``[R, T]``; falls back to 0
+    if the fit is not finite.
+    """
+    features = baseline_features(obs, horizon)
+    x = jnp.where(mask[..., None], features, 0.0).reshape(-1, features.shape[-1])
+    y = jnp.where(mask, returns, 0.0).reshape(-1)
+    gram = x.T @ x + ridge * jnp.eye(x.shape[-1], dtype=x.dtype)
+    coef = jnp.linalg.solve(gram, x.T @ y)
+    coef = jnp.where(jnp.all(jnp.isfinite(coef)), coef, 0.0)
+    return features @ coef
+
+
+def real_advantages(batch: Transition, cfg: NormlConfig, horizon: int) -> jax.Array:
+    """Discounted return minus the linear baseline for one task's ``batch [R, T]`` -> ``[R, T]``."""
+    returns = discounted_returns(batch.reward, batch.mask, cfg.gamma)
+    advantages = returns - linear_baseline(batch.obs, returns, batch.mask, horizon, cfg.baseline_ridge)
+    if cfg.whiten_advantages:
+        mean = masked_mean(advantages, batch.mask)
+        std = jnp.sqrt(masked_mean((advantages - mean) ** 2, batch.mask))
+        advantages = (advantages - mean) / (std + 1e-8)
+    return jnp.where(batch.mask, advantages, 0.0)
+
+
+def policy_gradient_loss(
+    nets: Networks, policy_params, batch: Transition, weights: jax.Array
+) -> jax.Array:
+    """``-mean(log pi(a|s) * w)`` over the valid transitions of ``batch`` (weights constant)."""
+    log_prob = nets.log_prob(policy_params, batch.obs, batch.action)
+    return -masked_mean(log_prob * jax.lax.stop_gradient(weights), batch.mask)
+
+
+def inner_update(
+    nets: Networks, cfg: NormlConfig, params: MetaParams, batch: Transition, horizon: int
+):
+    """One inner step from one task's ``batch [R, T]`` -> adapted policy params ``theta'``.
+
+    Differentiable in ``params`` (second order): ``A_psi`` is kept inside the inner loss.
+    """
+    if cfg.variant == "dr":
+        return params.policy
+    if cfg.variant == "norml":
+        weights = nets.pseudo_advantage(params.advantage, batch)
+        inner_loss = lambda p: -masked_mean(
+            nets.log_prob(p, batch.obs, batch.action) * weights, batch.mask
+        )
+    else:
+        weights = real_advantages(batch, cfg, horizon)
+        inner_loss = lambda p: policy_gradient_loss(nets, p, batch, weights)
+    grads = jax.grad(inner_loss)(params.policy)
+    lr = params.inner_lr if cfg.learn_inner_lr else jax.lax.stop_gradient(params.inner_lr)
+    if not isinstance(lr, dict):
+        lr = jax.tree_util.tree_map(lambda _: lr, params.policy)
+    offset = params.offset if cfg.use_offset else jax.tree_util.tree_map(jnp.zeros_like, params.offset)
+    return jax.tree_util.tree_map(
+        lambda p, g, a, e: p - a * g + e, params.policy, grads, lr, offset
+    )
+
+
+def outer_loss(
+    nets: Networks,
+    cfg: NormlConfig,
+    params: MetaParams,
+    inner_batch: Transition,
+    outer_batch: Transition,
+    horizon: int,
+) -> jax.Array:
+    """Mean over tasks of the post-update policy-gradient loss; batches ``[tasks, R, T]``."""
+
+    def one_task(inner, outer):
+        adapted = inner_update(nets, cfg, params, inner, horizon)
+        return policy_gradient_loss(nets, adapted, outer, real_advantages(outer, cfg, horizon))
+
+    return jnp.mean(jax.vmap(one_task)(inner_batch, outer_batch))
+
+
+def make_optimizer(cfg: NormlConfig) -> optax.GradientTransformation:
+    """Adam with the learning rate decayed linearly to 0 over ``n_iterations``."""
+    adam = optax.adam(optax.linear_schedule(cfg.outer_lr, 0.0, cfg.n_iterations))
+    if cfg.max_grad_norm > 0:
+        return optax.chain(optax.clip_by_global_norm(cfg.max_grad_norm), adam)
+    return adam
+
+
+def _all_finite(tree) -> jax.Array:
+    return jnp.all(jnp.stack([jnp.all(jnp.isfinite(x)) for x in jax.tree_util.tree_leaves(tree)]))
+
+
+def _log_subset(batch: Transition, keep: int) -> Transition:
+    return jax.tree_util.tree_map(lambda x: x[:, :keep], batch)
+
+
+@dataclasses.dataclass(frozen=True)
+class MetaTrainer:
+    """Pure meta-training functions for one environment and config.
+
+    ``init(key) -> MetaTrainState``;
+    ``step(state, key) -> (state, metrics, TaskBatchLog)``: one whole meta-iteration (inner-batch
+    rollouts, adaptation, outer rollouts, second-order outer gradient, Adam step);
+    ``run(state, key, n_steps) -> (state, metrics [n], TaskBatchLog [n, ...])``: a ``lax.scan``
+    over ``step``. None of them is jitted: wrap the one you call in ``jax.jit``.
+    """
+
+    env: Environment
+    cfg: NormlConfig
+
+    @property
+    def nets(self) -> Networks:
+        return make_networks(self.env, self.cfg)
+
+    def init(self, key: jax.Array) -> MetaTrainState:
+        params = init_meta_params(key, self.env, self.cfg)
+        opt_state = make_optimizer(self.cfg).init(params)
+        zero = jnp.zeros((), jnp.int32)
+        return MetaTrainState(params, opt_state, zero, zero)
+
+    def sample_task_ids(self, key: jax.Array) -> jax.Array:
+        pool = self.env.train_task_ids
+        replace = self.cfg.tasks_per_iteration > pool.shape[0]
+        return jax.random.choice(key, pool, (self.cfg.tasks_per_iteration,), replace=replace)
+
+    def step(self, state: MetaTrainState, key: jax.Array):
+        env, cfg, nets = self.env, self.cfg, self.nets
+        task_key, inner_key, outer_key = jax.random.split(key, 3)
+        task_ids = self.sample_task_ids(task_key)
+        task_params = env.task_params(task_ids)
+        params = state.params
+        n = cfg.rollouts_per_task
+
+        inner_batch = batched_real_rollouts(env, task_params, nets.act_fn, params.policy, inner_key, n)
+        adapted = jax.vmap(lambda b: inner_update(nets, cfg, params, b, env.horizon))(inner_batch)
+        outer_batch = batched_real_rollouts(
+            env, task_params, nets.act_fn, adapted, outer_key, n, policy_per_task=True
+        )
+        loss, grads = jax.value_and_grad(
+            lambda p: outer_loss(nets, cfg, p, inner_batch, outer_batch, env.horizon)
+        )(params)
+
+        finite = _all_finite(grads) & jnp.isfinite(loss)
+        updates, opt_state = make_optimizer(cfg).update(grads, state.opt_state, params)
+        new_params = optax.apply_updates(params, updates)
+        keep = lambda new, old: jax.tree_util.tree_map(lambda a, b: jnp.where(finite, a, b), new, old)
+        new_state = MetaTrainState(
+            params=keep(new_params, params),
+            opt_state=keep(opt_state, state.opt_state),
+            iteration=state.iteration + 1,
+            skipped_updates=state.skipped_updates + (~finite).astype(jnp.int32),
+        )
+        metrics = {
+            "pre_update_return": jnp.mean(episode_return(inner_batch)),
+            "post_update_return": jnp.mean(episode_return(outer_batch)),
+            "outer_loss": loss,
+            "grad_norm": optax.global_norm(grads),
+            "update_skipped": ~finite,
+        }
+        keep_n = cfg.logged_rollouts_per_phase
+        both = jax.tree_util.tree_map(
+            lambda a, b: jnp.concatenate([a, b], axis=1),
+            _log_subset(inner_batch, keep_n),
+            _log_subset(outer_batch, keep_n),
+        )
+        log = TaskBatchLog(both.obs, both.action, both.next_obs, both.mask, task_ids)
+        return new_state, metrics, log
+
+    def run(self, state: MetaTrainState, key: jax.Array, n_steps: int):
+        def body(state, step_key):
+            state, metrics, log = self.step(state, step_key)
+            return state, (metrics, log)
+
+        state, (metrics, log) = jax.lax.scan(body, state, jax.random.split(key, n_steps))
+        return state, metrics, log

@@ -1,0 +1,135 @@
+"""Rollouts as ``lax.scan``: real ones in an environment and imagined ones in a learned model.
+
+Both go through one scan (:func:`unroll`) over a transition function, so a model driven by the
+true dynamics reproduces a real rollout exactly. Shapes are unbatched (``[T, ...]``); callers
+``vmap`` over rollouts and tasks, or use :func:`batched_real_rollouts`.
+"""
+
+from __future__ import annotations
+
+from typing import Callable, NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from mwcnp_jax.envs.base import Environment, PyTree, StepResult
+
+ActFn = Callable[[jax.Array, jax.Array], jax.Array]  # (key, obs [obs_dim]) -> action [act_dim]
+TransitionFn = Callable[[jax.Array, PyTree, jax.Array], StepResult]  # (key, state, action)
+
+
+class Transition(NamedTuple):
+    """A rollout of ``T`` steps (leading axes ``[..., T]`` once batched)."""
+
+    obs: jax.Array  # [T, obs_dim]
+    action: jax.Array  # [T, act_dim]
+    reward: jax.Array  # [T]
+    next_obs: jax.Array  # [T, obs_dim]
+    done: jax.Array  # [T] bool: this step terminated the episode
+    mask: jax.Array  # [T] bool: the step happened (no termination before it)
+
+
+def _select(keep_new: jax.Array, new: PyTree, old: PyTree) -> PyTree:
+    return jax.tree_util.tree_map(lambda n, o: jnp.where(keep_new, n, o), new, old)
+
+
+def unroll(
+    transition_fn: TransitionFn,
+    act_fn: ActFn,
+    key: jax.Array,
+    state: PyTree,
+    obs: jax.Array,
+    horizon: int,
+) -> Transition:
+    """Run ``horizon`` steps of ``transition_fn`` driven by ``act_fn``.
+
+    After a step reports ``done`` the state is frozen and later steps get ``mask = False``; their
+    entries are kept finite but must not be used (every loss and the dataset apply ``mask``).
+    """
+
+    def body(carry, step_key):
+        state, obs, alive = carry
+        act_key, env_key = jax.random.split(step_key)
+        action = act_fn(act_key, obs)
+        result = transition_fn(env_key, state, action)
+        transition = Transition(obs, action, result.reward, result.obs, result.done, alive)
+        next_alive = alive & ~result.done
+        carry = (_select(alive, result.state, state), _select(alive, result.obs, obs), next_alive)
+        return carry, transition
+
+    init = (state, obs, jnp.ones((), bool))
+    _, transitions = jax.lax.scan(body, init, jax.random.split(key, horizon))
+    return transitions
+
+
+def real_rollout(
+    env: Environment, params: PyTree, act_fn: ActFn, key: jax.Array, horizon: int | None = None
+) -> Transition:
+    """One episode of one task in the real environment -> Transition ``[T]``."""
+    reset_key, run_key = jax.random.split(key)
+    state, obs = env.reset(reset_key, params)
+    step = lambda k, s, a: env.step(k, s, a, params)
+    return unroll(step, act_fn, run_key, state, obs, horizon or env.horizon)
+
+
+def model_transition_fn(
+    env: Environment, sample_next_obs: Callable[[jax.Array, jax.Array, jax.Array], jax.Array]
+) -> TransitionFn:
+    """A transition function over observations from a next-observation sampler.
+
+    ``sample_next_obs(key, obs, action) -> next_obs``; reward and termination come from the
+    environment's own rules applied to the predicted observation.
+    """
+
+    def step(key, obs, action):
+        next_obs = sample_next_obs(key, obs, action)
+        reward = env.reward_from_obs(obs, action, next_obs)
+        return StepResult(next_obs, next_obs, reward, env.done_from_obs(next_obs))
+
+    return step
+
+
+def imagined_rollout(
+    env: Environment,
+    sample_next_obs: Callable[[jax.Array, jax.Array, jax.Array], jax.Array],
+    act_fn: ActFn,
+    key: jax.Array,
+    initial_obs: jax.Array,
+    horizon: int | None = None,
+) -> Transition:
+    """One rollout in a learned model from ``initial_obs [obs_dim]`` -> Transition ``[T]``."""
+    step = model_transition_fn(env, sample_next_obs)
+    return unroll(step, act_fn, key, initial_obs, initial_obs, horizon or env.horizon)
+
+
+def batched_real_rollouts(
+    env: Environment,
+    task_params: PyTree,
+    make_act_fn: Callable[[PyTree], ActFn],
+    policy_params: PyTree,
+    key: jax.Array,
+    n_rollouts: int,
+    horizon: int | None = None,
+    policy_per_task: bool = False,
+) -> Transition:
+    """``n_rollouts`` real rollouts in each task -> Transition ``[tasks, n_rollouts, T]``.
+
+    ``task_params`` has a leading task axis; ``policy_params`` too when ``policy_per_task``.
+    Task ``i`` draws from ``fold_in(key, i)``.
+    """
+    n_tasks = jax.tree_util.tree_leaves(task_params)[0].shape[0]
+
+    def one_task(task_index, params, policy):
+        act_fn = make_act_fn(policy)
+        keys = jax.random.split(jax.random.fold_in(key, task_index), n_rollouts)
+        return jax.vmap(lambda k: real_rollout(env, params, act_fn, k, horizon))(keys)
+
+    policy_axis = 0 if policy_per_task else None
+    return jax.vmap(one_task, in_axes=(0, 0, policy_axis))(
+        jnp.arange(n_tasks), task_params, policy_params
+    )
+
+
+def episode_return(transitions: Transition) -> jax.Array:
+    """Undiscounted return of each rollout, masked -> ``transitions.reward.shape[:-1]``."""
+    return jnp.sum(jnp.where(transitions.mask, transitions.reward, 0.0), axis=-1)
