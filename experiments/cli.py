@@ -1,0 +1,60 @@
+"""The command line shared by every experiment: ``--preset NAME`` picks a config, then tyro
+generates the remaining flags from the config dataclass, with the preset's values as defaults.
+Errors in the input end with one line on stderr and exit status 2 (usage) or 1 (run)."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from typing import Callable, Sequence, TypeVar
+
+import tyro
+
+from mwcnp_jax.io import FileFormatError
+from mwcnp_jax.pipeline import RunFolderError
+
+Config = TypeVar("Config")
+
+
+def parse_config(presets: dict[str, Config], argv: Sequence[str] | None, prog: str,
+                 default_preset: str = "paper") -> Config:
+    """``--preset NAME`` (default ``default_preset``) plus tyro flags for the config fields."""
+    argv = list(sys.argv[1:] if argv is None else argv)
+    parser = argparse.ArgumentParser(prog=prog, add_help=False)
+    parser.add_argument("--preset", default=default_preset)
+    known, rest = parser.parse_known_args(argv)
+    if known.preset not in presets:
+        fail(f"unknown preset {known.preset!r}; choose one of {', '.join(presets)}", status=2)
+    default = presets[known.preset]
+    description = (f"Presets (--preset NAME, default {default_preset}): {', '.join(presets)}. "
+                   f"Flags below show the values of preset {known.preset!r}.")
+    try:
+        return tyro.cli(type(default), default=default, args=rest, prog=prog, description=description)
+    except ValueError as err:  # a config's own validation (e.g. a negative size)
+        fail(str(err), status=2)
+
+
+def fail(message: str, status: int = 1):
+    print(f"error: {message}", file=sys.stderr)
+    raise SystemExit(status)
+
+
+PRNG_IMPLS = ("threefry2x32", "rbg", "unsafe_rbg")
+
+
+def run_main(cfg, run: Callable[[], object]) -> None:
+    """Run an experiment under ``cfg.prng_impl``, turning expected failures into one-line errors."""
+    if cfg.prng_impl not in PRNG_IMPLS:
+        fail(f"unknown PRNG implementation {cfg.prng_impl!r}; choose one of {', '.join(PRNG_IMPLS)}",
+             status=2)
+    import jax
+
+    jax.config.update("jax_default_prng_impl", cfg.prng_impl)
+    try:
+        run()
+    except (RunFolderError, FileFormatError, ValueError) as err:
+        fail(str(err))
+    except OSError as err:
+        fail(f"{err.strerror or err}: {getattr(err, 'filename', '') or ''}".rstrip(": "))
+    except KeyboardInterrupt:
+        fail("interrupted; run the same command again to resume", status=130)

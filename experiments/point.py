@@ -1,0 +1,71 @@
+"""The 2-D point agent (paper Table 1): ``python -m experiments.point [--preset quick]``."""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+from typing import Sequence
+
+from experiments.cli import parse_config, run_main
+from mwcnp_jax.adapt import EvalConfig
+from mwcnp_jax.cnp import CNPConfig
+from mwcnp_jax.envs.point import PointEnv
+from mwcnp_jax.norml import REFERENCE_CONFIGS, NormlConfig
+from mwcnp_jax.pipeline import ExperimentSpec, Setting, run_experiment
+
+SPEC = ExperimentSpec(
+    metric="post_update_loss",
+    settings=(Setting("1-rollout"),),
+    paper={"1-rollout": {
+        "MWCNP": {"mean": 1.74, "std": 0.65, "median": 1.75},
+        "NORML-1": {"mean": 12.23, "std": 7.81, "median": 12.17},
+        "ORACLE": {"mean": 1.15, "std": 0.59, "median": 0.84},
+    }},
+    figures=("per_task_bars", "point_trajectories"),
+)
+
+
+@dataclasses.dataclass(frozen=True)
+class PointConfig:
+    """Point-agent experiment: NoRML meta-training, CNP, and the 1-rollout test protocol."""
+
+    out: Path = Path("runs/point")
+    """Output folder (resumed if it holds a partial run of the same config)."""
+    seed: int = 0
+    overwrite: bool = False
+    """Replace a finished run in --out."""
+    env: PointEnv = PointEnv()
+    norml: NormlConfig = REFERENCE_CONFIGS["point_norml"]
+    cnp: CNPConfig = CNPConfig(max_context=10, n_targets=32, batch_tasks=64, n_steps=3000,
+                               steps_per_chunk=500)
+    eval: EvalConfig = EvalConfig()
+    meta_chunk_iterations: int = 100
+    """Meta-iterations per jitted chunk (one dataset shard and checkpoint per chunk)."""
+    prng_impl: str = "rbg"
+    """JAX PRNG for the run: rbg compiles several times faster than threefry on a CPU."""
+
+    def __post_init__(self):
+        if self.meta_chunk_iterations <= 0:
+            raise ValueError(f"meta_chunk_iterations must be positive, got {self.meta_chunk_iterations}")
+
+
+PRESETS = {
+    "paper": PointConfig(),
+    "quick": PointConfig(
+        out=Path("runs/point_quick"),
+        norml=dataclasses.replace(REFERENCE_CONFIGS["point_norml"], n_iterations=200,
+                                  rollouts_per_task=10, log_rollouts_per_phase=5),
+        cnp=CNPConfig(max_context=10, n_targets=16, batch_tasks=32, n_steps=600, steps_per_chunk=300),
+        eval=EvalConfig(n_seeds=2, n_eval_rollouts=10),
+        meta_chunk_iterations=100,
+    ),
+}
+
+
+def main(argv: Sequence[str] | None = None) -> None:
+    cfg = parse_config(PRESETS, argv, prog="python -m experiments.point")
+    run_main(cfg, lambda: run_experiment(cfg, SPEC))
+
+
+if __name__ == "__main__":
+    main()

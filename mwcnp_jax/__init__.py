@@ -1,0 +1,31 @@
+"""mwcnp_jax: Meta-World Conditional Neural Processes with NoRML, in pure JAX.
+
+The public pieces are pure functions and frozen dataclasses that compose under ``jit``, ``vmap``
+and ``grad``: environments (:mod:`mwcnp_jax.envs`), rollouts, NoRML meta-training, the CNP world
+model, and test-time adaptation.
+"""
+
+from mwcnp_jax.adapt import METHODS, EvalConfig, evaluate_task, evaluate_tasks
+from mwcnp_jax.cnp import CNP, CNPConfig, CNPModel, CNPTrainer, ContextBatch, fit_normalizer, to_device_dataset
+from mwcnp_jax.data import DatasetError, DatasetWriter, OfflineDataset, load_dataset
+from mwcnp_jax.envs import ENV_NAMES, Environment, StepResult, make
+from mwcnp_jax.norml import (
+    REFERENCE_CONFIGS,
+    MetaParams,
+    MetaTrainer,
+    MetaTrainState,
+    NormlConfig,
+    inner_update,
+    make_networks,
+    outer_loss,
+)
+from mwcnp_jax.rollout import Transition, batched_real_rollouts, imagined_rollout, real_rollout, unroll
+
+__all__ = [
+    "CNP", "CNPConfig", "CNPModel", "CNPTrainer", "ContextBatch", "DatasetError", "DatasetWriter",
+    "ENV_NAMES", "Environment", "EvalConfig", "METHODS", "MetaParams", "MetaTrainState",
+    "MetaTrainer", "NormlConfig", "OfflineDataset", "REFERENCE_CONFIGS", "StepResult",
+    "Transition", "batched_real_rollouts", "evaluate_task", "evaluate_tasks", "fit_normalizer",
+    "imagined_rollout", "inner_update", "load_dataset", "make", "make_networks", "outer_loss",
+    "real_rollout", "to_device_dataset", "unroll",
+]

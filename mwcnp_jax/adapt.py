@@ -1,0 +1,174 @@
+"""Test-time adaptation of the meta-policy, and its evaluation in the real target tasks.
+
+For one target task and one seed, every method starts from the same real data and is scored
+with the same evaluation noise:
+
+* ``PRE``: the meta-policy ``theta``, not adapted.
+* ``NORML-1``: one inner step from the first real rollout (or its first ``n`` transitions).
+* ``MWCNP``: the CNP is conditioned on that same real data, ``n_adaptation_rollouts - 1`` rollouts
+  are imagined in it from the real initial observation with the stochastic meta-policy, and the
+  inner step uses the real rollout plus the imagined ones.
+* ``ORACLE``: one inner step from ``n_adaptation_rollouts`` full real rollouts (the first one is
+  the real rollout above).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from mwcnp_jax.cnp import CNP, CNPModel, ContextBatch
+from mwcnp_jax.envs.base import Environment, PyTree
+from mwcnp_jax.norml import MetaParams, NormlConfig, inner_update, make_networks
+from mwcnp_jax.rollout import Transition, episode_return, imagined_rollout, real_rollout
+
+METHODS = ("PRE", "NORML-1", "MWCNP", "ORACLE")
+
+
+@dataclasses.dataclass(frozen=True)
+class EvalConfig:
+    """The test protocol."""
+
+    n_adaptation_rollouts: int = 25
+    n_eval_rollouts: int = 25
+    n_seeds: int = 5
+    n_kept_imagined: int = 3  # imagined rollouts returned for plotting
+
+    def __post_init__(self):
+        for name in ("n_adaptation_rollouts", "n_eval_rollouts", "n_seeds"):
+            if getattr(self, name) <= 0:
+                raise ValueError(f"eval.{name} must be positive, got {getattr(self, name)}")
+        if self.n_adaptation_rollouts < 2:
+            raise ValueError("eval.n_adaptation_rollouts must be at least 2 (1 real + imagined)")
+
+
+class TaskEvaluation(NamedTuple):
+    """Results for one (task, seed); batched ones carry leading ``[tasks, seeds]`` axes."""
+
+    returns: dict  # method -> [] mean undiscounted return over the evaluation rollouts
+    real: Transition  # [T] the real rollout the adaptation saw (mask cut to the context)
+    imagined: Transition  # [n_kept_imagined, T]
+    evaluated: dict  # method -> Transition [T], the first evaluation rollout
+
+
+def first_transitions(rollout: Transition, n: int | None) -> Transition:
+    """Keep only the first ``n`` transitions valid (``None`` keeps the whole rollout)."""
+    if n is None:
+        return rollout
+    return rollout._replace(mask=rollout.mask & (jnp.arange(rollout.mask.shape[-1]) < n))
+
+
+def as_context(rollouts: Transition) -> ContextBatch:
+    """Flatten rollouts ``[..., T]`` into one CNP context set ``[N]``."""
+    flat = lambda x, d: x.reshape(-1, *x.shape[x.ndim - d:]) if d else x.reshape(-1)
+    return ContextBatch(flat(rollouts.obs, 1), flat(rollouts.action, 1),
+                        flat(rollouts.next_obs, 1), flat(rollouts.mask, 0))
+
+
+def _pad_rollouts(rollouts: Transition, n: int) -> Transition:
+    """Pad ``[r, T]`` rollouts to ``[n, T]`` with masked-out copies (no effect on any loss)."""
+    pad = lambda x: jnp.concatenate([x, jnp.zeros((n - x.shape[0], *x.shape[1:]), x.dtype)])
+    return jax.tree_util.tree_map(pad, rollouts)
+
+
+def _stack(trees: list) -> PyTree:
+    return jax.tree_util.tree_map(lambda *xs: jnp.stack(xs), *trees)
+
+
+def adapted_policies(
+    env: Environment,
+    norml_cfg: NormlConfig,
+    cnp: CNP,
+    meta_params: MetaParams,
+    cnp_model: CNPModel,
+    task_params: PyTree,
+    key: jax.Array,
+    eval_cfg: EvalConfig,
+    n_context_transitions: int | None = None,
+):
+    """Adapt to one task by every method -> ``(policies [methods], real [T], imagined)``.
+
+    ``policies`` is the policy params of :data:`METHODS`, stacked on a leading axis. The three
+    adaptation batches are padded to one size so a single inner step is traced for all.
+    """
+    nets = make_networks(env, norml_cfg)
+    act = nets.act_fn(meta_params.policy)
+    real_key, imagine_key = jax.random.split(key)
+    n = eval_cfg.n_adaptation_rollouts
+    real = jax.vmap(lambda k: real_rollout(env, task_params, act, k))(jax.random.split(real_key, n))
+    one_real = first_transitions(jax.tree_util.tree_map(lambda x: x[:1], real), n_context_transitions)
+
+    latent = cnp.latent(cnp_model, as_context(one_real))
+    sample = lambda k, obs, action: cnp.sample_next_obs(cnp_model, latent, k, obs, action)
+    initial_obs = one_real.obs[0, 0]
+    imagined = jax.vmap(lambda k: imagined_rollout(env, sample, act, k, initial_obs))(
+        jax.random.split(imagine_key, n - 1)
+    )
+    mixed = jax.tree_util.tree_map(lambda a, b: jnp.concatenate([a, b]), one_real, imagined)
+
+    batches = _stack([_pad_rollouts(one_real, n), mixed, real])  # NORML-1, MWCNP, ORACLE
+    adapted = jax.vmap(lambda b: inner_update(nets, norml_cfg, meta_params, b, env.horizon))(batches)
+    pre = jax.tree_util.tree_map(lambda x: x[None], meta_params.policy)
+    policies = jax.tree_util.tree_map(lambda a, b: jnp.concatenate([a, b]), pre, adapted)
+    keep = jax.tree_util.tree_map(lambda x: x[: eval_cfg.n_kept_imagined], imagined)
+    return policies, jax.tree_util.tree_map(lambda x: x[0], one_real), keep
+
+
+def evaluate_task(
+    env: Environment,
+    norml_cfg: NormlConfig,
+    cnp: CNP,
+    meta_params: MetaParams,
+    cnp_model: CNPModel,
+    task_params: PyTree,
+    key: jax.Array,
+    eval_cfg: EvalConfig,
+    n_context_transitions: int | None = None,
+) -> TaskEvaluation:
+    """Adapt by every method and score each with the same evaluation keys (one task, one seed)."""
+    adapt_key, eval_key = jax.random.split(key)
+    policies, real, imagined = adapted_policies(
+        env, norml_cfg, cnp, meta_params, cnp_model, task_params, adapt_key, eval_cfg,
+        n_context_transitions,
+    )
+    nets = make_networks(env, norml_cfg)
+    eval_keys = jax.random.split(eval_key, eval_cfg.n_eval_rollouts)
+
+    def score(policy):
+        rollouts = jax.vmap(lambda k: real_rollout(env, task_params, nets.act_fn(policy), k))(eval_keys)
+        return jnp.mean(episode_return(rollouts)), jax.tree_util.tree_map(lambda x: x[0], rollouts)
+
+    returns, evaluated = jax.vmap(score)(policies)
+    returns = {method: returns[i] for i, method in enumerate(METHODS)}
+    evaluated = {m: jax.tree_util.tree_map(lambda x: x[i], evaluated) for i, m in enumerate(METHODS)}
+    return TaskEvaluation(returns, real, imagined, evaluated)
+
+
+def evaluate_tasks(
+    env: Environment,
+    norml_cfg: NormlConfig,
+    cnp: CNP,
+    meta_params: MetaParams,
+    cnp_model: CNPModel,
+    task_params: PyTree,
+    key: jax.Array,
+    eval_cfg: EvalConfig,
+    n_context_transitions: int | None = None,
+) -> TaskEvaluation:
+    """:func:`evaluate_task` over ``task_params [tasks]`` and ``eval_cfg.n_seeds`` seeds.
+
+    Seed ``j`` of task ``i`` uses ``fold_in(fold_in(key, i), j)``. Leaves ``[tasks, seeds, ...]``.
+    """
+    n_tasks = jax.tree_util.tree_leaves(task_params)[0].shape[0]
+
+    def one(task_index, seed, params):
+        k = jax.random.fold_in(jax.random.fold_in(key, task_index), seed)
+        return evaluate_task(env, norml_cfg, cnp, meta_params, cnp_model, params, k, eval_cfg,
+                             n_context_transitions)
+
+    seeds = jnp.arange(eval_cfg.n_seeds)
+    per_seed = lambda i, params: jax.vmap(lambda s: one(i, s, params))(seeds)
+    return jax.vmap(per_seed)(jnp.arange(n_tasks), task_params)

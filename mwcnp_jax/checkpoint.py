@@ -1,0 +1,56 @@
+"""Checkpoints of any pytree: flax's msgpack serialisation, a checksum, atomic replacement.
+
+A checkpoint file is a msgpack map ``{"format", "version", "meta", "sha256", "payload"}``, with
+``payload = flax.serialization.to_bytes(tree)``. Loading needs a target tree of the same structure
+(``from_bytes`` restores into it) and refuses a truncated, corrupted or foreign file by name.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+from flax import serialization
+
+from mwcnp_jax.io import FileFormatError, atomic_write_bytes, sha256_bytes
+
+FORMAT = "mwcnp-checkpoint"
+VERSION = 1
+
+
+def save_checkpoint(path, tree: Any, meta: dict | None = None) -> None:
+    payload = serialization.to_bytes(tree)
+    record = {
+        "format": FORMAT,
+        "version": VERSION,
+        "meta": json.dumps(meta or {}),
+        "sha256": sha256_bytes(payload),
+        "payload": payload,
+    }
+    atomic_write_bytes(path, serialization.msgpack_serialize(record))
+
+
+def load_checkpoint(path, target: Any) -> tuple[Any, dict]:
+    """Restore ``path`` into the structure of ``target`` -> ``(tree, meta)``."""
+    path = Path(path)
+    if not path.is_file():
+        raise FileFormatError(f"checkpoint {path} does not exist")
+    try:
+        record = serialization.msgpack_restore(path.read_bytes())
+    except Exception:
+        raise FileFormatError(f"checkpoint {path} is truncated or corrupted (not msgpack)") from None
+    if not isinstance(record, dict) or record.get("format") != FORMAT:
+        raise FileFormatError(f"checkpoint {path} is not an mwcnp_jax checkpoint")
+    if record.get("version") != VERSION:
+        raise FileFormatError(
+            f"checkpoint {path} has format version {record.get('version')}, expected {VERSION}"
+        )
+    payload = record.get("payload", b"")
+    if sha256_bytes(payload) != record.get("sha256"):
+        raise FileFormatError(f"checkpoint {path} is corrupted (checksum mismatch)")
+    try:
+        tree = serialization.from_bytes(target, payload)
+    except Exception as err:
+        raise FileFormatError(f"checkpoint {path} does not match the expected model ({err})") from None
+    return tree, json.loads(record["meta"])

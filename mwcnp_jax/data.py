@@ -1,0 +1,204 @@
+"""The offline dataset: every logged ``(s, a, s')`` of meta-training, grouped per task batch.
+
+On disk a dataset is a folder::
+
+    meta.json          format, version, environment, dimensions, counts, seed, library versions,
+                       and the list of shards with their SHA-256
+    shard_00000.npz    obs, next_obs [n, R, T, obs_dim] float32; action [n, R, T, act_dim] float32;
+    shard_00001.npz    mask [n, R, T] bool; task_id, iteration [n] int32;
+    ...                task_descriptor [n] float32 (diagnostics only: no model reads it)
+
+One row ``n`` is one task batch ``B_i``: the ``R`` logged rollouts of one task in one
+meta-iteration (pre-update rollouts first). Each shard and ``meta.json`` are written atomically
+and ``meta.json`` lists a shard only once it is complete, so a crash never leaves a listed shard
+half-written. Loading checks the format, the dimensions against the environment, every checksum
+and that all values are finite.
+"""
+
+from __future__ import annotations
+
+import io
+import platform
+from importlib import metadata
+from pathlib import Path
+from typing import NamedTuple
+
+import numpy as np
+
+from mwcnp_jax.io import FileFormatError, atomic_write_bytes, atomic_write_json, read_json, sha256_file
+
+FORMAT = "mwcnp-offline-dataset"
+FORMAT_VERSION = 1
+SHARD_FIELDS = ("obs", "action", "next_obs", "mask", "task_id", "iteration", "task_descriptor")
+
+
+class DatasetError(FileFormatError):
+    """A dataset is missing, corrupted, or does not fit the environment."""
+
+
+class OfflineDataset(NamedTuple):
+    """A loaded dataset, transitions flattened per task batch: ``[batches, R * T, ...]``."""
+
+    obs: np.ndarray
+    action: np.ndarray
+    next_obs: np.ndarray
+    mask: np.ndarray  # [batches, R * T] bool: a real transition (not after termination)
+    task_id: np.ndarray  # [batches]
+    iteration: np.ndarray  # [batches]
+    task_descriptor: np.ndarray  # [batches]
+
+    @property
+    def n_batches(self) -> int:
+        return self.obs.shape[0]
+
+    @property
+    def n_transitions(self) -> int:
+        return int(self.mask.sum())
+
+    def split(self, validation_fraction: float) -> tuple["OfflineDataset", "OfflineDataset"]:
+        """Split by task batch: the last ``validation_fraction`` of batches is held out."""
+        n_val = max(1, int(round(self.n_batches * validation_fraction)))
+        if n_val >= self.n_batches:
+            raise DatasetError(f"dataset has {self.n_batches} task batches: too few to split")
+        head = OfflineDataset(*(x[:-n_val] for x in self))
+        tail = OfflineDataset(*(x[-n_val:] for x in self))
+        return head, tail
+
+
+def library_versions() -> dict[str, str]:
+    versions = {"python": platform.python_version()}
+    for name in ("jax", "jaxlib", "flax", "optax", "numpy", "mujoco", "mujoco-mjx"):
+        try:
+            versions[name] = metadata.version(name)
+        except metadata.PackageNotFoundError:
+            pass
+    return versions
+
+
+class DatasetWriter:
+    """Appends shards to a dataset folder; resumable (``truncate`` drops shards past a point)."""
+
+    def __init__(self, root, *, env_name: str, obs_dim: int, act_dim: int, horizon: int,
+                 rollouts_per_batch: int, seed: int):
+        self.root = Path(root)
+        meta_path = self.root / "meta.json"
+        if meta_path.exists():
+            self.meta = read_json(meta_path, "dataset metadata")
+            expected = dict(env=env_name, obs_dim=obs_dim, act_dim=act_dim, horizon=horizon,
+                            rollouts_per_batch=rollouts_per_batch)
+            for key, value in expected.items():
+                if self.meta.get(key) != value:
+                    raise DatasetError(
+                        f"dataset {self.root} has {key}={self.meta.get(key)!r}, this run needs "
+                        f"{value!r}: use another output folder"
+                    )
+        else:
+            self.meta = {
+                "format": FORMAT, "format_version": FORMAT_VERSION, "env": env_name,
+                "obs_dim": obs_dim, "act_dim": act_dim, "horizon": horizon,
+                "rollouts_per_batch": rollouts_per_batch, "seed": seed,
+                "versions": library_versions(), "n_batches": 0, "n_transitions": 0,
+                "shards": [], "complete": False,
+            }
+            self._write_meta()
+
+    @property
+    def n_shards(self) -> int:
+        return len(self.meta["shards"])
+
+    def _write_meta(self) -> None:
+        atomic_write_json(self.root / "meta.json", self.meta)
+
+    def truncate(self, n_shards: int) -> None:
+        """Forget shards from index ``n_shards`` on (after resuming from an earlier checkpoint)."""
+        self.meta["shards"] = self.meta["shards"][:n_shards]
+        self.meta["n_batches"] = sum(s["n_batches"] for s in self.meta["shards"])
+        self.meta["n_transitions"] = sum(s["n_transitions"] for s in self.meta["shards"])
+        self.meta["complete"] = False
+        self._write_meta()
+
+    def append(self, **arrays: np.ndarray) -> None:
+        """Write one shard of task batches (fields of :data:`SHARD_FIELDS`, leading axis ``n``)."""
+        missing = set(SHARD_FIELDS) - set(arrays)
+        if missing:
+            raise ValueError(f"shard lacks fields {sorted(missing)}")
+        shard = {k: np.asarray(arrays[k]) for k in SHARD_FIELDS}
+        _check_shard(shard, self.meta, f"new shard for {self.root}")
+        name = f"shard_{self.n_shards:05d}.npz"
+        buffer = io.BytesIO()
+        np.savez(buffer, **shard)
+        atomic_write_bytes(self.root / name, buffer.getvalue())
+        self.meta["shards"].append({
+            "file": name, "n_batches": int(shard["obs"].shape[0]),
+            "n_transitions": int(shard["mask"].sum()), "sha256": sha256_file(self.root / name),
+        })
+        self.meta["n_batches"] += self.meta["shards"][-1]["n_batches"]
+        self.meta["n_transitions"] += self.meta["shards"][-1]["n_transitions"]
+        self._write_meta()
+
+    def finish(self) -> None:
+        self.meta["complete"] = True
+        self._write_meta()
+
+
+def _check_shard(shard: dict, meta: dict, where: str) -> None:
+    n = shard["obs"].shape[0]
+    r, t = meta["rollouts_per_batch"], meta["horizon"]
+    expected = {
+        "obs": (n, r, t, meta["obs_dim"]), "next_obs": (n, r, t, meta["obs_dim"]),
+        "action": (n, r, t, meta["act_dim"]), "mask": (n, r, t),
+        "task_id": (n,), "iteration": (n,), "task_descriptor": (n,),
+    }
+    for key, shape in expected.items():
+        if shard[key].shape != shape:
+            raise DatasetError(f"{where}: {key} has shape {shard[key].shape}, expected {shape}")
+    for key in ("obs", "action", "next_obs", "task_descriptor"):
+        if not np.all(np.isfinite(shard[key])):
+            raise DatasetError(f"{where}: {key} holds NaN or Inf values")
+
+
+def load_dataset(root, *, env_name: str | None = None, obs_dim: int | None = None,
+                 act_dim: int | None = None) -> OfflineDataset:
+    """Read and validate a dataset folder -> :class:`OfflineDataset`.
+
+    Raises :class:`DatasetError` naming the problem: missing folder or file, another format or
+    version, another environment or dimensions, a checksum mismatch, wrong shapes, NaN or Inf.
+    """
+    root = Path(root)
+    if not root.is_dir():
+        raise DatasetError(f"dataset folder {root} does not exist")
+    meta = read_json(root / "meta.json", "dataset metadata")
+    if meta.get("format") != FORMAT:
+        raise DatasetError(f"{root} is not an mwcnp_jax offline dataset")
+    if meta.get("format_version") != FORMAT_VERSION:
+        raise DatasetError(
+            f"dataset {root} has format version {meta.get('format_version')}, "
+            f"this library reads version {FORMAT_VERSION}"
+        )
+    for key, want in (("env", env_name), ("obs_dim", obs_dim), ("act_dim", act_dim)):
+        if want is not None and meta.get(key) != want:
+            raise DatasetError(f"dataset {root} has {key}={meta.get(key)!r}, expected {want!r}")
+    if not meta.get("shards"):
+        raise DatasetError(f"dataset {root} holds no shards")
+    parts = {k: [] for k in SHARD_FIELDS}
+    for entry in meta["shards"]:
+        path = root / entry["file"]
+        if not path.is_file():
+            raise DatasetError(f"dataset shard {path} is missing")
+        if sha256_file(path) != entry["sha256"]:
+            raise DatasetError(f"dataset shard {path} is corrupted or truncated (checksum mismatch)")
+        try:
+            with np.load(path) as npz:
+                shard = {k: npz[k] for k in SHARD_FIELDS}
+        except Exception as err:
+            raise DatasetError(f"dataset shard {path} is unreadable ({err})") from None
+        _check_shard(shard, meta, f"dataset shard {path}")
+        for k in SHARD_FIELDS:
+            parts[k].append(shard[k])
+    arrays = {k: np.concatenate(v) for k, v in parts.items()}
+    flat = lambda x: x.reshape(x.shape[0], -1, *x.shape[3:])
+    return OfflineDataset(
+        obs=flat(arrays["obs"]), action=flat(arrays["action"]), next_obs=flat(arrays["next_obs"]),
+        mask=flat(arrays["mask"]), task_id=arrays["task_id"], iteration=arrays["iteration"],
+        task_descriptor=arrays["task_descriptor"],
+    )

@@ -1,0 +1,274 @@
+"""The experiment protocol, stage by stage, resumable: meta-train -> dataset -> CNP -> evaluate.
+
+``run_experiment(cfg)`` writes into ``cfg.out``::
+
+    config.json            the resolved configuration
+    logs/run.log           human-readable log;  logs/meta_train.jsonl, logs/cnp.jsonl  metrics
+    dataset/               the offline dataset (see mwcnp_jax.data)
+    checkpoints/           meta.ckpt, cnp.ckpt (latest of each stage, with its progress)
+    results.json           the results contract;  results.md  the table beside the paper
+    figures/*.png          the figures
+
+Every long stage is a Python loop over jitted ``lax.scan`` chunks with a progress bar, and saves
+its checkpoint after each chunk; a run started again with the same command resumes from there.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import logging
+import shutil
+import time
+from pathlib import Path
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from tqdm.auto import tqdm
+
+from mwcnp_jax.adapt import METHODS, EvalConfig, TaskEvaluation, evaluate_tasks
+from mwcnp_jax.checkpoint import load_checkpoint, save_checkpoint
+from mwcnp_jax.cnp import CNP, CNPConfig, CNPTrainer, fit_normalizer, to_device_dataset
+from mwcnp_jax.data import DatasetWriter, load_dataset
+from mwcnp_jax.envs.base import Environment
+from mwcnp_jax.io import atomic_write_json, atomic_write_text, read_json
+from mwcnp_jax import report
+from mwcnp_jax.norml import MetaTrainer, NormlConfig
+
+log = logging.getLogger("mwcnp_jax")
+
+
+class RunFolderError(ValueError):
+    """The output folder cannot be used for this run."""
+
+
+@dataclasses.dataclass(frozen=True)
+class Setting:
+    """One test setting: a name and how many real transitions the adaptation may read."""
+
+    name: str
+    n_context_transitions: int | None = None  # None: the whole real rollout
+
+
+@dataclasses.dataclass(frozen=True)
+class ExperimentSpec:
+    """What an experiment fixes beyond its config: metric, settings, the paper's numbers, plots."""
+
+    metric: str  # "post_update_loss" (minus the return) or "post_update_return"
+    settings: tuple[Setting, ...]
+    paper: dict  # {setting: {method: {"mean", "std", "median"}}}
+    figures: tuple[str, ...]  # names understood by mwcnp_jax.report.FIGURES
+
+
+def _jsonable(obj: Any) -> Any:
+    if dataclasses.is_dataclass(obj):
+        return {f.name: _jsonable(getattr(obj, f.name)) for f in dataclasses.fields(obj)}
+    if isinstance(obj, (tuple, list)):
+        return [_jsonable(x) for x in obj]
+    if isinstance(obj, Path):
+        return str(obj)
+    return obj
+
+
+def config_record(cfg) -> dict:
+    record = _jsonable(cfg)
+    for volatile in ("out", "overwrite"):
+        record.pop(volatile, None)
+    return record
+
+
+def prepare_run_folder(out: Path, cfg, overwrite: bool) -> bool:
+    """Create or reuse ``out``; True when resuming a partial run of the same config."""
+    config_path = out / "config.json"
+    if out.exists() and not out.is_dir():
+        raise RunFolderError(f"output path {out} exists and is not a folder")
+    if out.is_dir() and (out / "results.json").exists() and not overwrite:
+        raise RunFolderError(
+            f"output folder {out} already holds a finished run; pass --overwrite to replace it"
+        )
+    if out.is_dir() and overwrite:
+        for name in ("config.json", "results.json", "results.md", "logs", "dataset", "checkpoints", "figures"):
+            path = out / name
+            if path.is_dir():
+                shutil.rmtree(path)
+            elif path.exists():
+                path.unlink()
+    resuming = config_path.exists()
+    if resuming:
+        saved = read_json(config_path, "run config")
+        if saved != config_record(cfg):
+            raise RunFolderError(
+                f"output folder {out} holds a partial run with another config; use another "
+                "--out or pass --overwrite"
+            )
+    try:
+        (out / "logs").mkdir(parents=True, exist_ok=True)
+        probe = out / ".write_probe"
+        probe.write_text("ok")
+        probe.unlink()
+    except OSError as err:
+        raise RunFolderError(f"output folder {out} is not writable ({err.strerror})") from None
+    if not resuming:
+        atomic_write_json(config_path, config_record(cfg))
+    return resuming
+
+
+def _setup_logging(out: Path) -> None:
+    log.setLevel(logging.INFO)
+    for handler in list(log.handlers):
+        log.removeHandler(handler)
+        handler.close()
+    file_handler = logging.FileHandler(out / "logs" / "run.log")
+    file_handler.setFormatter(logging.Formatter("%(asctime)s %(message)s"))
+    log.addHandler(file_handler)
+    log.propagate = False
+
+
+def _write_jsonl(path: Path, rows: list[dict]) -> None:
+    atomic_write_text(path, "".join(json.dumps(r) + "\n" for r in rows))
+
+
+def _chunk_summary(metrics: dict, chunk: int) -> dict:
+    host = jax.device_get(metrics)
+    row = {"chunk": chunk}
+    for name, values in host.items():
+        values = np.asarray(values)
+        row[name] = int(values.sum()) if values.dtype == bool else float(values.mean())
+    return row
+
+
+def meta_train_stage(env: Environment, norml_cfg: NormlConfig, out: Path, seed: int,
+                     chunk_iterations: int):
+    """Meta-train with NoRML, logging every task batch to ``out/dataset`` -> meta params."""
+    trainer = MetaTrainer(env, norml_cfg)
+    root_key = jax.random.fold_in(jax.random.PRNGKey(seed), 0)
+    n_chunks = -(-norml_cfg.n_iterations // chunk_iterations)
+    state = trainer.init(jax.random.fold_in(root_key, 0))
+    ckpt_path = out / "checkpoints" / "meta.ckpt"
+    history: list[dict] = []
+    done_chunks = 0
+    if ckpt_path.exists():
+        state, meta = load_checkpoint(ckpt_path, state)
+        done_chunks, history = meta["chunks_done"], meta["history"]
+        log.info("meta-train: resuming after chunk %d of %d", done_chunks, n_chunks)
+    writer = DatasetWriter(
+        out / "dataset", env_name=env.name, obs_dim=env.obs_dim, act_dim=env.act_dim,
+        horizon=env.horizon, rollouts_per_batch=2 * norml_cfg.logged_rollouts_per_phase, seed=seed,
+    )
+    if done_chunks == n_chunks and writer.meta.get("complete"):
+        return state.params
+    writer.truncate(done_chunks)
+    run_chunk = jax.jit(trainer.run, static_argnums=2)
+    bar = tqdm(total=norml_cfg.n_iterations, initial=min(done_chunks * chunk_iterations, norml_cfg.n_iterations),
+               desc="meta-train", unit="it", dynamic_ncols=True)
+    for chunk in range(done_chunks, n_chunks):
+        n_steps = min(chunk_iterations, norml_cfg.n_iterations - chunk * chunk_iterations)
+        state, metrics, batch_log = run_chunk(state, jax.random.fold_in(root_key, chunk + 1), n_steps)
+        batch_log = jax.device_get(batch_log)
+        flat = lambda x: x.reshape(-1, *x.shape[2:])
+        task_ids = flat(batch_log.task_id)
+        descriptors = np.asarray(env.describe_tasks(env.task_params(jnp.asarray(task_ids))), np.float32)
+        iterations = np.repeat(np.arange(chunk * chunk_iterations, chunk * chunk_iterations + n_steps),
+                               batch_log.task_id.shape[1]).astype(np.int32)
+        writer.append(obs=flat(batch_log.obs), action=flat(batch_log.action),
+                      next_obs=flat(batch_log.next_obs), mask=flat(batch_log.mask),
+                      task_id=task_ids.astype(np.int32), iteration=iterations,
+                      task_descriptor=descriptors)
+        history.append(_chunk_summary(metrics, chunk))
+        save_checkpoint(ckpt_path, state, {"chunks_done": chunk + 1, "history": history})
+        _write_jsonl(out / "logs" / "meta_train.jsonl", history)
+        log.info("meta-train chunk %d: %s", chunk, history[-1])
+        bar.update(n_steps)
+        bar.set_postfix(post=f"{history[-1]['post_update_return']:.2f}")
+    bar.close()
+    writer.finish()
+    return state.params
+
+
+def cnp_stage(env: Environment, cnp_cfg: CNPConfig, out: Path, seed: int):
+    """Train the CNP offline from ``out/dataset`` -> the CNP model."""
+    dataset = load_dataset(out / "dataset", env_name=env.name, obs_dim=env.obs_dim, act_dim=env.act_dim)
+    train_set, val_set = dataset.split(cnp_cfg.validation_fraction)
+    normalizer = fit_normalizer(train_set.obs, train_set.action, train_set.next_obs, train_set.mask)
+    train_data = to_device_dataset(train_set.obs, train_set.action, train_set.next_obs, train_set.mask)
+    val_data = to_device_dataset(val_set.obs, val_set.action, val_set.next_obs, val_set.mask)
+    trainer = CNPTrainer(CNP(env.obs_dim, env.act_dim, cnp_cfg))
+    root_key = jax.random.fold_in(jax.random.PRNGKey(seed), 1)
+    state = trainer.init(jax.random.fold_in(root_key, 0), normalizer)
+    ckpt_path = out / "checkpoints" / "cnp.ckpt"
+    n_chunks = -(-cnp_cfg.n_steps // cnp_cfg.steps_per_chunk)
+    done_chunks, history = 0, []
+    if ckpt_path.exists():
+        state, meta = load_checkpoint(ckpt_path, state)
+        done_chunks, history = meta["chunks_done"], meta["history"]
+        log.info("cnp: resuming after chunk %d of %d", done_chunks, n_chunks)
+    run_chunk = jax.jit(trainer.run, static_argnums=3)
+    validate = jax.jit(trainer.validation_nll)
+    val_key = jax.random.fold_in(root_key, 10**6)
+    if not history:
+        history.append({"step": 0, "validation_nll": float(validate(state.model, val_key, val_data))})
+    bar = tqdm(total=cnp_cfg.n_steps, initial=min(done_chunks * cnp_cfg.steps_per_chunk, cnp_cfg.n_steps),
+               desc="cnp", unit="step", dynamic_ncols=True)
+    for chunk in range(done_chunks, n_chunks):
+        n_steps = min(cnp_cfg.steps_per_chunk, cnp_cfg.n_steps - chunk * cnp_cfg.steps_per_chunk)
+        state, metrics = run_chunk(state, jax.random.fold_in(root_key, chunk + 1), train_data, n_steps)
+        row = _chunk_summary(metrics, chunk)
+        row.update(step=int(state.step), validation_nll=float(validate(state.model, val_key, val_data)))
+        history.append(row)
+        save_checkpoint(ckpt_path, state, {"chunks_done": chunk + 1, "history": history})
+        _write_jsonl(out / "logs" / "cnp.jsonl", history)
+        log.info("cnp chunk %d: %s", chunk, row)
+        bar.update(n_steps)
+        bar.set_postfix(val_nll=f"{row['validation_nll']:.3f}")
+    bar.close()
+    return state.model, history
+
+
+def evaluate_stage(env: Environment, norml_cfg: NormlConfig, cnp_cfg: CNPConfig, eval_cfg: EvalConfig,
+                   meta_params, cnp_model, settings: tuple[Setting, ...], seed: int) -> dict[str, TaskEvaluation]:
+    """Adapt and evaluate on the target tasks for every setting -> {setting: TaskEvaluation}."""
+    cnp = CNP(env.obs_dim, env.act_dim, cnp_cfg)
+    targets = env.task_params(jnp.asarray(env.target_task_ids))
+    key = jax.random.fold_in(jax.random.PRNGKey(seed), 2)
+    results = {}
+    for setting in tqdm(settings, desc="evaluate", unit="setting", dynamic_ncols=True):
+        evaluate = jax.jit(
+            lambda m, c, t, k: evaluate_tasks(env, norml_cfg, cnp, m, c, t, k, eval_cfg,
+                                              setting.n_context_transitions)
+        )
+        results[setting.name] = jax.device_get(evaluate(meta_params, cnp_model, targets, key))
+    return results
+
+
+def run_experiment(cfg, spec: ExperimentSpec) -> dict:
+    """Run (or resume) the whole protocol for ``cfg`` -> the results record also saved to disk.
+
+    ``cfg`` is an experiment config with fields ``out, seed, overwrite, env, norml, cnp, eval,
+    meta_chunk_iterations``.
+    """
+    out = Path(cfg.out)
+    resuming = prepare_run_folder(out, cfg, cfg.overwrite)
+    _setup_logging(out)
+    log.info("%s run in %s (%s)", cfg.env.name, out, "resuming" if resuming else "new")
+    seconds = {}
+    start = time.perf_counter()
+    meta_params = meta_train_stage(cfg.env, cfg.norml, out, cfg.seed, cfg.meta_chunk_iterations)
+    seconds["meta_train"] = time.perf_counter() - start
+    start = time.perf_counter()
+    cnp_model, cnp_history = cnp_stage(cfg.env, cfg.cnp, out, cfg.seed)
+    seconds["cnp_train"] = time.perf_counter() - start
+    start = time.perf_counter()
+    evaluations = evaluate_stage(cfg.env, cfg.norml, cfg.cnp, cfg.eval, meta_params, cnp_model,
+                                 spec.settings, cfg.seed)
+    seconds["evaluate"] = time.perf_counter() - start
+    start = time.perf_counter()
+    record = report.results_record(cfg.env, spec, evaluations, seconds, cnp_history)
+    report.write_figures(cfg.env, spec, evaluations, record, out / "figures")
+    seconds["report"] = time.perf_counter() - start
+    record["stage_seconds"] = seconds
+    atomic_write_text(out / "results.md", report.markdown_table(record, spec))
+    atomic_write_json(out / "results.json", record)
+    log.info("done: %s", json.dumps(seconds))
+    return record

@@ -1,0 +1,203 @@
+"""Results in the paper's format: the ``results.json`` record, the Markdown table and figures.
+
+``results.json`` is an object ``{env, metric, rows, ...}``; each row is
+``{setting, method, mean, std, median, n_tasks, n_seeds, per_task, frac_worse_than_pre}``.
+``per_task`` is the metric of every target task averaged over seeds, in task order; mean, std and
+median are taken over ``per_task``; ``frac_worse_than_pre`` counts (task, seed) cases whose
+adapted policy scored worse than the unadapted meta-policy.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import numpy as np
+
+from mwcnp_jax.adapt import METHODS
+from mwcnp_jax.io import atomic_write_bytes
+
+TABLE_METHODS = ("MWCNP", "NORML-1", "ORACLE", "PRE")
+
+
+def metric_values(returns: np.ndarray, metric: str) -> np.ndarray:
+    """Turn mean returns into the reported metric (the loss is minus the return)."""
+    return -returns if metric == "post_update_loss" else returns
+
+
+def results_record(env, spec, evaluations: dict, stage_seconds: dict, cnp_history: list) -> dict:
+    rows = []
+    for setting in spec.settings:
+        evaluation = evaluations[setting.name]
+        pre = np.asarray(evaluation.returns["PRE"])  # [tasks, seeds]
+        for method in TABLE_METHODS:
+            returns = np.asarray(evaluation.returns[method])
+            values = metric_values(returns, spec.metric)
+            per_task = values.mean(axis=1)
+            rows.append({
+                "setting": setting.name,
+                "method": method,
+                "mean": float(per_task.mean()),
+                "std": float(per_task.std()),
+                "median": float(np.median(per_task)),
+                "n_tasks": int(values.shape[0]),
+                "n_seeds": int(values.shape[1]),
+                "per_task": [float(v) for v in per_task],
+                "frac_worse_than_pre": None if method == "PRE" else float(np.mean(returns < pre)),
+            })
+    return {
+        "env": env.name,
+        "metric": spec.metric,
+        "target_task_ids": [int(i) for i in env.target_task_ids],
+        "rows": rows,
+        "paper": spec.paper,
+        "cnp_validation_nll": [h["validation_nll"] for h in cnp_history],
+    }
+
+
+def markdown_table(record: dict, spec) -> str:
+    metric = record["metric"].replace("_", " ")
+    lines = [
+        f"# {record['env']}: {metric} on {len(record['target_task_ids'])} unseen target tasks",
+        "",
+        f"| setting | method | {metric}: mean +- std (median) | paper | worse than PRE | tasks x seeds |",
+        "|---|---|---|---|---|---|",
+    ]
+    for row in record["rows"]:
+        paper = spec.paper.get(row["setting"], {}).get(row["method"])
+        paper_text = f"{paper['mean']:.2f} +- {paper['std']:.2f} ({paper['median']:.2f})" if paper else "-"
+        paper_text = paper_text.replace("(nan)", "(-)")
+        worse = "-" if row["frac_worse_than_pre"] is None else f"{100 * row['frac_worse_than_pre']:.0f}%"
+        lines.append(
+            f"| {row['setting']} | {row['method']} | {row['mean']:.2f} +- {row['std']:.2f} "
+            f"({row['median']:.2f}) | {paper_text} | {worse} | {row['n_tasks']} x {row['n_seeds']} |"
+        )
+    if "stage_seconds" in record:
+        lines += ["", "Wall time per stage (s): " + ", ".join(
+            f"{k} {v:.1f}" for k, v in record["stage_seconds"].items())]
+    return "\n".join(lines) + "\n"
+
+
+def _pyplot():
+    os.environ.setdefault("MPLBACKEND", "Agg")
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def _save(fig, path: Path) -> None:
+    import io
+
+    buffer = io.BytesIO()
+    fig.savefig(buffer, format="png", dpi=120, bbox_inches="tight")
+    atomic_write_bytes(path, buffer.getvalue())
+
+
+def _rows(record, setting):
+    return {r["method"]: r for r in record["rows"] if r["setting"] == setting}
+
+
+def per_task_bars(env, spec, evaluations, record, folder: Path) -> None:
+    """Bars of the metric per target task for the adapted methods (error bars: std over seeds)."""
+    plt = _pyplot()
+    for setting in spec.settings:
+        evaluation = evaluations[setting.name]
+        methods = ("NORML-1", "MWCNP", "ORACLE")
+        n_tasks = len(env.target_task_ids)
+        fig, ax = plt.subplots(figsize=(max(6, 0.7 * n_tasks), 3.5))
+        width = 0.8 / len(methods)
+        for i, method in enumerate(methods):
+            values = metric_values(np.asarray(evaluation.returns[method]), spec.metric)
+            ax.bar(np.arange(n_tasks) + (i - 1) * width, values.mean(1), width, yerr=values.std(1),
+                   label=method, capsize=2)
+        ax.set_xticks(np.arange(n_tasks), [str(t) for t in env.target_task_ids], rotation=45)
+        ax.set_xlabel("target task index")
+        ax.set_ylabel(spec.metric.replace("_", " "))
+        ax.set_title(f"{env.name}, {setting.name}")
+        ax.legend()
+        _save(fig, folder / f"per_task_{setting.name}.png")
+        plt.close(fig)
+
+
+def point_trajectories(env, spec, evaluations, record, folder: Path, n_tasks: int = 4) -> None:
+    """Real, imagined and adapted point trajectories for a few target tasks (positions = 2 obs)."""
+    plt = _pyplot()
+    setting = spec.settings[0]
+    evaluation = evaluations[setting.name]
+    picks = np.linspace(0, len(env.target_task_ids) - 1, n_tasks).astype(int)
+    fig, axes = plt.subplots(1, n_tasks, figsize=(4 * n_tasks, 4), squeeze=False)
+
+    def path(t, index):
+        obs = np.asarray(t.obs)[index]
+        last = np.asarray(t.next_obs)[index][-1:]
+        return 2.0 * np.concatenate([obs, last])
+
+    for ax, task in zip(axes[0], picks):
+        seed = 0
+        ax.plot(*path(evaluation.real, (task, seed)).T, "k-o", label="real rollout", ms=3)
+        imagined = evaluation.imagined
+        for j in range(np.asarray(imagined.obs).shape[2]):
+            ax.plot(*path(imagined, (task, seed, j)).T, "--", color="tab:orange", alpha=0.7,
+                    label="hallucinated" if j == 0 else None)
+        for method, color in (("MWCNP", "tab:green"), ("ORACLE", "tab:blue"), ("NORML-1", "tab:red")):
+            ax.plot(*path(evaluation.evaluated[method], (task, seed)).T, "-", color=color,
+                    label=f"adapted ({method})")
+        ax.plot(1.0, 0.0, "r*", ms=14, label="goal")
+        ax.set_xlim(-2.05, 2.05)
+        ax.set_ylim(-2.05, 2.05)
+        ax.set_aspect("equal")
+        ax.set_title(f"target task {env.target_task_ids[task]}")
+    axes[0][0].legend(fontsize=7, loc="lower left")
+    _save(fig, folder / "point_trajectories.png")
+    plt.close(fig)
+
+
+def metric_vs_task_parameter(env, spec, evaluations, record, folder: Path) -> None:
+    """The metric against each target task's parameter, one panel per setting (cart-pole figure)."""
+    plt = _pyplot()
+    import jax.numpy as jnp
+
+    params = np.asarray(env.describe_tasks(env.task_params(jnp.asarray(env.target_task_ids))))
+    fig, axes = plt.subplots(1, len(spec.settings), figsize=(6 * len(spec.settings), 3.5), squeeze=False)
+    for ax, setting in zip(axes[0], spec.settings):
+        for method in ("NORML-1", "MWCNP", "ORACLE"):
+            values = metric_values(np.asarray(evaluations[setting.name].returns[method]), spec.metric)
+            ax.errorbar(params, values.mean(1), yerr=values.std(1), fmt="o-", capsize=2, label=method)
+        ax.set_xlabel(getattr(env, "task_parameter_label", "task parameter"))
+        ax.set_ylabel(spec.metric.replace("_", " "))
+        ax.set_title(setting.name)
+        ax.legend()
+    _save(fig, folder / "metric_vs_task_parameter.png")
+    plt.close(fig)
+
+
+def violins(env, spec, evaluations, record, folder: Path) -> None:
+    """Violin plots of the per-task metric for each method (Walker figure)."""
+    plt = _pyplot()
+    for setting in spec.settings:
+        rows = _rows(record, setting.name)
+        methods = [m for m in ("NORML-1", "MWCNP", "ORACLE", "PRE") if m in rows]
+        fig, ax = plt.subplots(figsize=(6, 4))
+        ax.violinplot([rows[m]["per_task"] for m in methods], showmedians=True)
+        ax.set_xticks(np.arange(1, len(methods) + 1), methods)
+        ax.set_ylabel(spec.metric.replace("_", " "))
+        ax.set_title(f"{env.name}, {setting.name}, {rows[methods[0]]['n_tasks']} tasks")
+        _save(fig, folder / f"violins_{setting.name}.png")
+        plt.close(fig)
+
+
+FIGURES = {
+    "per_task_bars": per_task_bars,
+    "point_trajectories": point_trajectories,
+    "metric_vs_task_parameter": metric_vs_task_parameter,
+    "violins": violins,
+}
+
+
+def write_figures(env, spec, evaluations, record, folder: Path) -> None:
+    folder.mkdir(parents=True, exist_ok=True)
+    for name in spec.figures:
+        FIGURES[name](env, spec, evaluations, record, folder)
