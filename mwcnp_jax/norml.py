@@ -289,6 +289,10 @@ def make_optimizer(cfg: NormlConfig) -> optax.GradientTransformation:
     return adam
 
 
+def _global_norm(tree) -> jax.Array:
+    return jnp.sqrt(sum(jnp.sum(jnp.square(x)) for x in jax.tree_util.tree_leaves(tree)))
+
+
 def _all_finite(tree) -> jax.Array:
     return jnp.all(jnp.stack([jnp.all(jnp.isfinite(x)) for x in jax.tree_util.tree_leaves(tree)]))
 
@@ -357,7 +361,7 @@ class MetaTrainer:
             "pre_update_return": jnp.mean(episode_return(inner_batch)),
             "post_update_return": jnp.mean(episode_return(outer_batch)),
             "outer_loss": loss,
-            "grad_norm": optax.global_norm(grads),
+            "grad_norm": _global_norm(grads),
             "update_skipped": ~finite,
         }
         keep_n = cfg.logged_rollouts_per_phase

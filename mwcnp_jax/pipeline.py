@@ -142,9 +142,12 @@ def _chunk_summary(metrics: dict, chunk: int) -> dict:
 def meta_train_stage(env: Environment, norml_cfg: NormlConfig, out: Path, seed: int,
                      chunk_iterations: int):
     """Meta-train with NoRML, logging every task batch to ``out/dataset`` -> meta params."""
+    if norml_cfg.n_iterations % chunk_iterations:
+        raise ValueError(f"norml.n_iterations={norml_cfg.n_iterations} is not a multiple of "
+                         f"meta_chunk_iterations={chunk_iterations}")
     trainer = MetaTrainer(env, norml_cfg)
     root_key = jax.random.fold_in(jax.random.PRNGKey(seed), 0)
-    n_chunks = -(-norml_cfg.n_iterations // chunk_iterations)
+    n_chunks = norml_cfg.n_iterations // chunk_iterations
     state = trainer.init(jax.random.fold_in(root_key, 0))
     ckpt_path = out / "checkpoints" / "meta.ckpt"
     history: list[dict] = []
@@ -161,10 +164,10 @@ def meta_train_stage(env: Environment, norml_cfg: NormlConfig, out: Path, seed: 
         return state.params
     writer.truncate(done_chunks)
     run_chunk = jax.jit(trainer.run, static_argnums=2)
-    bar = tqdm(total=norml_cfg.n_iterations, initial=min(done_chunks * chunk_iterations, norml_cfg.n_iterations),
+    bar = tqdm(total=norml_cfg.n_iterations, initial=done_chunks * chunk_iterations,
                desc="meta-train", unit="it", dynamic_ncols=True)
     for chunk in range(done_chunks, n_chunks):
-        n_steps = min(chunk_iterations, norml_cfg.n_iterations - chunk * chunk_iterations)
+        n_steps = chunk_iterations
         state, metrics, batch_log = run_chunk(state, jax.random.fold_in(root_key, chunk + 1), n_steps)
         batch_log = jax.device_get(batch_log)
         flat = lambda x: x.reshape(-1, *x.shape[2:])
@@ -189,6 +192,9 @@ def meta_train_stage(env: Environment, norml_cfg: NormlConfig, out: Path, seed: 
 
 def cnp_stage(env: Environment, cnp_cfg: CNPConfig, out: Path, seed: int):
     """Train the CNP offline from ``out/dataset`` -> the CNP model."""
+    if cnp_cfg.n_steps % cnp_cfg.steps_per_chunk:
+        raise ValueError(f"cnp.n_steps={cnp_cfg.n_steps} is not a multiple of "
+                         f"cnp.steps_per_chunk={cnp_cfg.steps_per_chunk}")
     dataset = load_dataset(out / "dataset", env_name=env.name, obs_dim=env.obs_dim, act_dim=env.act_dim)
     train_set, val_set = dataset.split(cnp_cfg.validation_fraction)
     normalizer = fit_normalizer(train_set.obs, train_set.action, train_set.next_obs, train_set.mask)
@@ -198,7 +204,7 @@ def cnp_stage(env: Environment, cnp_cfg: CNPConfig, out: Path, seed: int):
     root_key = jax.random.fold_in(jax.random.PRNGKey(seed), 1)
     state = trainer.init(jax.random.fold_in(root_key, 0), normalizer)
     ckpt_path = out / "checkpoints" / "cnp.ckpt"
-    n_chunks = -(-cnp_cfg.n_steps // cnp_cfg.steps_per_chunk)
+    n_chunks = cnp_cfg.n_steps // cnp_cfg.steps_per_chunk
     done_chunks, history = 0, []
     if ckpt_path.exists():
         state, meta = load_checkpoint(ckpt_path, state)
@@ -209,10 +215,10 @@ def cnp_stage(env: Environment, cnp_cfg: CNPConfig, out: Path, seed: int):
     val_key = jax.random.fold_in(root_key, 10**6)
     if not history:
         history.append({"step": 0, "validation_nll": float(validate(state.model, val_key, val_data))})
-    bar = tqdm(total=cnp_cfg.n_steps, initial=min(done_chunks * cnp_cfg.steps_per_chunk, cnp_cfg.n_steps),
+    bar = tqdm(total=cnp_cfg.n_steps, initial=done_chunks * cnp_cfg.steps_per_chunk,
                desc="cnp", unit="step", dynamic_ncols=True)
     for chunk in range(done_chunks, n_chunks):
-        n_steps = min(cnp_cfg.steps_per_chunk, cnp_cfg.n_steps - chunk * cnp_cfg.steps_per_chunk)
+        n_steps = cnp_cfg.steps_per_chunk
         state, metrics = run_chunk(state, jax.random.fold_in(root_key, chunk + 1), train_data, n_steps)
         row = _chunk_summary(metrics, chunk)
         row.update(step=int(state.step), validation_nll=float(validate(state.model, val_key, val_data)))

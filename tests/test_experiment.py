@@ -1,0 +1,88 @@
+"""The point experiment end to end through its command line, in subprocesses."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).parents[1]
+TINY = ["--preset", "quick", "--norml.n-iterations", "40", "--meta-chunk-iterations", "20",
+        "--cnp.n-steps", "100", "--cnp.steps-per-chunk", "50", "--eval.n-seeds", "2",
+        "--eval.n-eval-rollouts", "4"]
+
+
+def run_point(args, **kwargs):
+    env = dict(os.environ, PYTHONPATH=str(ROOT))
+    return subprocess.run([sys.executable, "-m", "experiments.point", *args], capture_output=True,
+                          text=True, cwd=ROOT, env=env, **kwargs)
+
+
+@pytest.fixture(scope="module")
+def finished_run(tmp_path_factory):
+    out = tmp_path_factory.mktemp("point") / "run"
+    result = run_point([*TINY, "--out", str(out)])
+    assert result.returncode == 0, result.stderr[-3000:]
+    return out
+
+
+def test_quick_run_writes_the_results_contract(finished_run):
+    record = json.loads((finished_run / "results.json").read_text())
+    assert record["env"] == "point" and record["metric"] == "post_update_loss"
+    methods = {row["method"] for row in record["rows"]}
+    assert {"MWCNP", "NORML-1", "ORACLE", "PRE"} <= methods
+    for row in record["rows"]:
+        assert set(row) >= {"setting", "method", "mean", "std", "median", "n_tasks", "n_seeds", "per_task"}
+        assert row["n_tasks"] == 10 and row["n_seeds"] == 2 and len(row["per_task"]) == 10
+    for name in ("config.json", "results.md", "logs/run.log", "logs/meta_train.jsonl", "logs/cnp.jsonl",
+                 "dataset/meta.json", "checkpoints/meta.ckpt", "checkpoints/cnp.ckpt",
+                 "figures/per_task_1-rollout.png", "figures/point_trajectories.png"):
+        assert (finished_run / name).is_file(), name
+    assert (finished_run / "figures/point_trajectories.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    meta = json.loads((finished_run / "dataset/meta.json").read_text())
+    assert meta["complete"] and meta["n_batches"] == 40 * 10 and meta["rollouts_per_batch"] == 10
+
+
+def test_finished_run_is_refused_without_overwrite(finished_run):
+    before = (finished_run / "results.json").read_bytes()
+    result = run_point([*TINY, "--out", str(finished_run)])
+    assert result.returncode == 1
+    assert result.stderr.strip().splitlines()[-1].startswith("error: output folder")
+    assert "Traceback" not in result.stderr
+    assert (finished_run / "results.json").read_bytes() == before
+
+
+def test_killed_run_resumes_to_the_same_results(finished_run, tmp_path):
+    out = tmp_path / "killed"
+    env = dict(os.environ, PYTHONPATH=str(ROOT))
+    proc = subprocess.Popen([sys.executable, "-m", "experiments.point", *TINY, "--out", str(out)],
+                            cwd=ROOT, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    checkpoint = out / "checkpoints" / "meta.ckpt"
+    deadline = time.time() + 240
+    while not checkpoint.exists() and time.time() < deadline and proc.poll() is None:
+        time.sleep(0.05)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    assert checkpoint.exists(), "the run never wrote its first checkpoint"
+    assert not (out / "results.json").exists()
+    result = run_point([*TINY, "--out", str(out)])
+    assert result.returncode == 0, result.stderr[-3000:]
+    assert "resuming" in (out / "logs" / "run.log").read_text()
+    rows = lambda p: json.loads((p / "results.json").read_text())["rows"]
+    assert rows(out) == rows(finished_run)
+
+
+@pytest.mark.parametrize("args, message", [
+    (["--preset", "nope"], "unknown preset 'nope'"),
+    (["--norml.tasks-per-iteration", "0"], "tasks_per_iteration must be positive"),
+    (["--norml.n-iterations", "30", "--meta-chunk-iterations", "20"], "not a multiple of meta_chunk_iterations"),
+    (["--prng-impl", "xorshift"], "unknown PRNG implementation"),
+])
+def test_bad_input_gets_one_line_error(tmp_path, args, message):
+    result = run_point([*TINY, "--out", str(tmp_path / "bad"), *args])
+    assert result.returncode != 0
+    assert message in result.stderr and "Traceback" not in result.stderr

@@ -1,0 +1,99 @@
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from mwcnp_jax.norml import (
+    REFERENCE_CONFIGS,
+    MetaTrainer,
+    NormlConfig,
+    discounted_returns,
+    inner_update,
+    linear_baseline,
+    make_networks,
+    outer_loss,
+)
+from mwcnp_jax.rollout import batched_real_rollouts
+
+
+@pytest.fixture(scope="module")
+def batches(point_env, tiny_norml, point_trainer):
+    """Fixed inner and outer batches [tasks, rollouts, T] for gradient checks."""
+    state = point_trainer.init(jax.random.PRNGKey(5))
+    nets = make_networks(point_env, tiny_norml)
+    params = point_env.task_params(jnp.array([10, 2000, 3900]))
+    inner = batched_real_rollouts(point_env, params, nets.act_fn, state.params.policy, jax.random.PRNGKey(1), 4)
+    outer = batched_real_rollouts(point_env, params, nets.act_fn, state.params.policy, jax.random.PRNGKey(2), 4)
+    return state.params, inner, outer
+
+
+def _to64(tree):
+    return jax.tree_util.tree_map(lambda x: jnp.asarray(x, jnp.float64) if jnp.issubdtype(x.dtype, jnp.floating) else x, tree)
+
+
+def test_advantage_gradient_is_second_order_and_matches_finite_differences(point_env, tiny_norml, batches):
+    nets = make_networks(point_env, tiny_norml)
+    with jax.enable_x64(True):
+        params, inner, outer = _to64(batches)
+        loss = lambda p: outer_loss(nets, tiny_norml, p, inner, outer, point_env.horizon)
+        grads = jax.grad(loss)(params)
+        flat_grad = jnp.concatenate([g.ravel() for g in jax.tree_util.tree_leaves(grads.advantage)])
+        assert float(jnp.linalg.norm(flat_grad)) > 1e-6
+        direction = jax.tree_util.tree_map(
+            lambda x: jax.random.normal(jax.random.PRNGKey(x.size), x.shape, x.dtype), params.advantage)
+        analytic = sum(jnp.vdot(g, d) for g, d in zip(jax.tree_util.tree_leaves(grads.advantage),
+                                                       jax.tree_util.tree_leaves(direction)))
+        eps = 1e-5
+        shifted = lambda s: params.replace(advantage=jax.tree_util.tree_map(lambda p, d: p + s * d, params.advantage, direction))
+        numeric = (loss(shifted(eps)) - loss(shifted(-eps))) / (2 * eps)
+        np.testing.assert_allclose(float(analytic), float(numeric), rtol=1e-4, atol=1e-9)
+
+
+def test_learned_inner_lr_and_offset_receive_gradients(point_env, batches):
+    cfg = dataclasses.replace(REFERENCE_CONFIGS["cartpole_norml"], inner_lr=0.1)
+    nets = make_networks(point_env, cfg)
+    trainer = MetaTrainer(point_env, cfg)
+    params = trainer.init(jax.random.PRNGKey(0)).params
+    _, inner, outer = batches
+    grads = jax.grad(lambda p: outer_loss(nets, cfg, p, inner, outer, point_env.horizon))(params)
+    norm = lambda tree: float(sum(jnp.sum(g**2) for g in jax.tree_util.tree_leaves(tree)))
+    assert norm(grads.inner_lr) > 0 and norm(grads.offset) > 0 and norm(grads.advantage) > 0
+
+
+def test_discounted_returns_match_a_loop():
+    rewards = jnp.array([[1.0, 2.0, 3.0, 4.0]])
+    mask = jnp.array([[True, True, True, False]])
+    got = discounted_returns(rewards, mask, 0.5)
+    np.testing.assert_allclose(got, [[1 + 0.5 * 2 + 0.25 * 3, 2 + 0.5 * 3, 3, 0]], rtol=1e-6)
+
+
+def test_linear_baseline_fits_a_linear_function_of_its_features():
+    obs = jax.random.normal(jax.random.PRNGKey(0), (6, 10, 2))
+    returns = 3.0 * obs[..., 0] - obs[..., 1] + 0.5
+    mask = jnp.ones((6, 10), bool)
+    np.testing.assert_allclose(linear_baseline(obs, returns, mask, 10, 1e-5), returns, atol=1e-3)
+
+
+@pytest.mark.parametrize("variant", ["maml", "dr"])
+def test_variants_share_the_step(point_env, variant):
+    cfg = dataclasses.replace(REFERENCE_CONFIGS[f"cartpole_{variant}"], tasks_per_iteration=2, rollouts_per_task=3,
+                              n_iterations=5)
+    trainer = MetaTrainer(point_env, cfg)
+    state, metrics, log = jax.jit(trainer.step)(trainer.init(jax.random.PRNGKey(0)), jax.random.PRNGKey(1))
+    assert int(state.iteration) == 1 and np.isfinite(float(metrics["outer_loss"]))
+    assert log.obs.shape == (2, 6, point_env.horizon, 2)
+
+
+def test_meta_training_improves_post_update_return(trained_state):
+    _, metrics, _ = trained_state
+    post = np.asarray(metrics["post_update_return"])
+    assert post[-5:].mean() > post[:5].mean() + 1.0
+
+
+def test_config_validation_names_the_field():
+    with pytest.raises(ValueError, match="tasks_per_iteration must be positive"):
+        NormlConfig(tasks_per_iteration=0)
+    with pytest.raises(ValueError, match="unknown NoRML variant"):
+        NormlConfig(variant="ppo")
