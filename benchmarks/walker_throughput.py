@@ -1,0 +1,241 @@
+"""Throughput of the full Walker2DRandParams env step (MJX) against the number of tasks.
+
+Each measurement is one jitted ``vmap`` over tasks of a ``lax.scan`` over ``--steps`` env steps
+(``WalkerEnv.step``: per-task model build, ``frame_skip`` physics steps, divergence guard,
+observation, reward, done), every task with its own random parameters and random actions.
+Reported: env steps/s = tasks * steps / time and physics steps/s = env steps/s * frame_skip,
+best of ``--repeats`` timed calls after a warm-up (compile) call.
+
+Solver settings are compared in the same run: the env's defaults ("fast": Newton 2 iterations,
+4 line-search steps, eulerdamp off) against brax's MJX defaults ("brax_default": 4 / 50,
+eulerdamp on) at every task count, and a few other settings at the largest count only. Native
+MuJoCo C (``mujoco.rollout`` with ``os.cpu_count()`` threads, one MjModel per task with the same
+kind of parameters) is measured on the host CPU as a reference.
+
+    python benchmarks/walker_throughput.py            # full sweep for this platform
+    python benchmarks/walker_throughput.py --quick    # small smoke run
+"""
+
+from __future__ import annotations
+
+import argparse
+import copy
+import importlib.metadata
+import json
+import os
+import platform
+import sys
+import time
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+from mujoco import rollout as mj_rollout
+
+from mwcnp_jax.envs.walker import WalkerEnv, load_mj_model
+
+SETTINGS = {
+    "fast": dict(iterations=2, ls_iterations=4, eulerdamp=False),
+    "brax_default": dict(iterations=4, ls_iterations=50, eulerdamp=True),
+    "it4_ls4_eulerdamp": dict(iterations=4, ls_iterations=4, eulerdamp=True),
+    "it4_ls4": dict(iterations=4, ls_iterations=4, eulerdamp=False),
+    "it3_ls4": dict(iterations=3, ls_iterations=4, eulerdamp=False),
+    "it2_ls4_eulerdamp": dict(iterations=2, ls_iterations=4, eulerdamp=True),
+}
+MAIN_SETTINGS = ("fast", "brax_default")
+TASK_COUNTS = {"gpu": (1, 64, 1024, 4096, 16384), "cpu": (1, 16, 64, 256)}
+QUICK_TASK_COUNTS = {"gpu": (1, 1024), "cpu": (1, 64)}
+
+
+def hardware() -> dict:
+    cpu = platform.processor() or platform.machine()
+    try:
+        with open("/proc/cpuinfo") as f:
+            cpu = next(line.split(":", 1)[1].strip() for line in f if line.startswith("model name"))
+    except (OSError, StopIteration):
+        pass
+    devices = jax.devices()
+    return {
+        "backend": jax.default_backend(),
+        "devices": [d.device_kind for d in devices],
+        "cpu": cpu,
+        "cpu_count": os.cpu_count(),
+    }
+
+
+def versions() -> dict:
+    out = {"python": sys.version.split()[0]}
+    for name in ("jax", "jaxlib", "mujoco", "mujoco-mjx", "numpy"):
+        try:
+            out[name] = importlib.metadata.version(name)
+        except importlib.metadata.PackageNotFoundError:
+            out[name] = None
+    return out
+
+
+def make_rollout(env: WalkerEnv, steps: int):
+    """jit(vmap over tasks) of a ``steps``-long scan of env steps with uniform random actions."""
+
+    def one_task(key, params):
+        state, _ = env.reset(key, params)
+
+        def body(carry, step_key):
+            state, total = carry
+            action = jax.random.uniform(step_key, (env.act_dim,), minval=-1.0, maxval=1.0)
+            result = env.step(None, state, action, params)
+            return (result.state, total + result.reward), result.done
+
+        (state, total), done = jax.lax.scan(body, (state, 0.0), jax.random.split(key, steps))
+        return total, done.any(), state.qpos
+
+    return jax.jit(jax.vmap(one_task))
+
+
+def time_mjx(setting: str, n_tasks: int, steps: int, repeats: int) -> dict:
+    env = WalkerEnv(**SETTINGS[setting])
+    params = jax.jit(env.task_params)(jnp.arange(n_tasks))
+    keys = jax.random.split(jax.random.PRNGKey(0), n_tasks)
+    run = make_rollout(env, steps)
+    start = time.perf_counter()
+    jax.block_until_ready(run(keys, params))
+    compile_s = time.perf_counter() - start
+    times = []
+    for _ in range(repeats):
+        start = time.perf_counter()
+        total, _, qpos = jax.block_until_ready(run(keys, params))
+        times.append(time.perf_counter() - start)
+    best = min(times)
+    env_steps = n_tasks * steps / best
+    return {
+        "engine": "mjx",
+        "setting": setting,
+        **SETTINGS[setting],
+        "tasks": n_tasks,
+        "env_steps_per_call": steps,
+        "frame_skip": env.frame_skip,
+        "seconds_best": best,
+        "seconds_all": times,
+        "compile_and_first_call_s": compile_s,
+        "env_steps_per_s": env_steps,
+        "physics_steps_per_s": env_steps * env.frame_skip,
+        "all_finite": bool(np.isfinite(np.asarray(total)).all() & np.isfinite(np.asarray(qpos)).all()),
+    }
+
+
+def time_native(n_tasks: int, steps: int, repeats: int, setting: str) -> dict:
+    env = WalkerEnv(**SETTINGS[setting]) if setting != "native_default" else WalkerEnv()
+    params = jax.tree_util.tree_map(np.asarray, env.task_params(jnp.arange(n_tasks)))
+    if setting == "native_default":
+        nominal = load_mj_model(env.timestep, iterations=100, ls_iterations=50, eulerdamp=True)
+    else:
+        nominal = load_mj_model(env.timestep, env.iterations, env.ls_iterations, env.eulerdamp)
+    models = []
+    for i in range(n_tasks):
+        model = copy.copy(nominal)
+        model.body_mass[:] *= params.body_mass[i]
+        model.body_inertia[:] *= params.body_inertia[i]
+        model.geom_friction[:] *= params.geom_friction[i]
+        model.dof_damping[:] *= params.dof_damping[i]
+        models.append(model)
+    nthread = os.cpu_count()
+    datas = [mujoco.MjData(models[0]) for _ in range(nthread)]
+    spec = mujoco.mjtState.mjSTATE_FULLPHYSICS
+    initial = np.zeros((n_tasks, mujoco.mj_stateSize(models[0], spec)))
+    for i in range(n_tasks):
+        mujoco.mj_getState(models[i], mujoco.MjData(models[i]), initial[i], spec)
+    nstep = steps * env.frame_skip
+    rng = np.random.default_rng(0)
+    control = np.repeat(rng.uniform(-1, 1, (n_tasks, steps, 6)), env.frame_skip, axis=1)
+    mj_rollout.rollout(models, datas, initial, control, nstep=nstep)
+    times = []
+    for _ in range(repeats):
+        start = time.perf_counter()
+        mj_rollout.rollout(models, datas, initial, control, nstep=nstep)
+        times.append(time.perf_counter() - start)
+    best = min(times)
+    env_steps = n_tasks * steps / best
+    return {
+        "engine": "mujoco_c_rollout",
+        "setting": setting,
+        "nthread": nthread,
+        "tasks": n_tasks,
+        "env_steps_per_call": steps,
+        "frame_skip": env.frame_skip,
+        "seconds_best": best,
+        "seconds_all": times,
+        "env_steps_per_s": env_steps,
+        "physics_steps_per_s": env_steps * env.frame_skip,
+    }
+
+
+def print_row(row: dict) -> None:
+    print(
+        f"{row['engine']:<17} {row['setting']:<18} {row['tasks']:>6} "
+        f"{row['env_steps_per_s'] / 1e3:>12.1f} {row['physics_steps_per_s'] / 1e6:>10.3f} "
+        f"{row.get('compile_and_first_call_s', float('nan')):>9.1f}",
+        flush=True,
+    )
+
+
+def main(argv=None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--quick", action="store_true", help="small smoke run")
+    parser.add_argument("--tasks", type=int, nargs="*", help="task counts (default per platform)")
+    parser.add_argument("--steps", type=int, help="env steps per timed call")
+    parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--no-extra", action="store_true", help="skip the extra solver settings")
+    parser.add_argument("--native-tasks", type=int, help="tasks for native MuJoCo (default: min(max, 1024))")
+    parser.add_argument("--out", help="JSON path (default benchmarks/results/walker_throughput_<platform>.json)")
+    args = parser.parse_args(argv)
+
+    backend = "gpu" if jax.default_backend() == "gpu" else "cpu"
+    counts = args.tasks or (QUICK_TASK_COUNTS if args.quick else TASK_COUNTS)[backend]
+    steps = args.steps or (10 if args.quick else (100 if backend == "gpu" else 25))
+    repeats = 1 if args.quick else args.repeats
+    out = args.out or os.path.join(
+        os.path.dirname(os.path.abspath(__file__)), "results", f"walker_throughput_{backend}.json"
+    )
+    os.makedirs(os.path.dirname(os.path.abspath(out)), exist_ok=True)
+    record = {
+        "benchmark": "walker_throughput",
+        "command": " ".join([os.path.basename(sys.executable)] + sys.argv),
+        "hardware": hardware(),
+        "versions": versions(),
+        "env": {"timestep": WalkerEnv.timestep, "frame_skip": WalkerEnv.frame_skip},
+        "settings": SETTINGS,
+        "rows": [],
+    }
+    print(json.dumps({k: record[k] for k in ("hardware", "versions")}))
+    print(f"{'engine':<17} {'setting':<18} {'tasks':>6} {'K env st/s':>12} {'M phys/s':>10} {'compile s':>9}")
+
+    def add(row):
+        record["rows"].append(row)
+        print_row(row)
+        with open(out, "w") as f:  # written after every row, so a cut-off run keeps its results
+            json.dump(record, f, indent=1)
+
+    for n_tasks in counts:
+        for setting in MAIN_SETTINGS:
+            add(time_mjx(setting, n_tasks, steps, repeats))
+    if not (args.quick or args.no_extra):
+        for setting in SETTINGS:
+            if setting not in MAIN_SETTINGS:
+                add(time_mjx(setting, max(counts), steps, repeats))
+    native_tasks = args.native_tasks or min(max(counts), 1024)
+    for setting in ("native_default", "fast"):
+        add(time_native(native_tasks, steps, repeats, setting))
+
+    fast = {r["tasks"]: r for r in record["rows"] if r["setting"] == "fast" and r["engine"] == "mjx"}
+    brax = {r["tasks"]: r for r in record["rows"] if r["setting"] == "brax_default"}
+    record["speedup_fast_over_brax_default"] = {
+        n: fast[n]["physics_steps_per_s"] / brax[n]["physics_steps_per_s"] for n in fast if n in brax
+    }
+    with open(out, "w") as f:
+        json.dump(record, f, indent=1)
+    print("speedup fast / brax_default:", {n: round(v, 2) for n, v in record["speedup_fast_over_brax_default"].items()})
+    print("wrote", out)
+
+
+if __name__ == "__main__":
+    main()
