@@ -36,12 +36,20 @@ sensors, of which this model has none) is always recomputed, as it is a cheap su
 
 Solver. MJX's cost is dominated by the constraint solver; the defaults here are Newton with
 ``iterations=2, ls_iterations=4`` and Euler damping disabled (``eulerdamp=False``: the joint
-damping of at most 0.22 is integrated explicitly, far inside its stability limit). Against
-native MuJoCo with its defaults (100 / 50 iterations, eulerdamp on, float64) these settings
-stay within the tolerance stated in ``tests/test_walker_env.py`` over 20 env steps, including
-corner tasks. A step whose physics produces a non-finite or exploding (``|qvel| > 1e3``) state
-is not kept: the state and observation stay those before the step, the reward is 0 and
-``done`` is True, so no NaN reaches the outputs.
+damping of at most 0.22 is integrated explicitly, far inside its stability limit). Measured on
+8 tasks (4 sampled, 4 corners with every multiplier at a bound) and random actions, one env step
+at a time from native MuJoCo's trajectory (native defaults: 100 / 50 iterations, eulerdamp on,
+float64): median max-abs error 1.7e-3 in qpos and 0.15 in qvel (almost all of it explicit vs
+implicit damping: with eulerdamp on the median is 6e-7), worst step 0.13 / 12 (an impact the two
+Newton iterations do not converge; ``iterations=4`` brings every step to 1e-5 / 1e-4 with eulerdamp
+on). With native's own solver settings MJX matches native MuJoCo to 1e-5 over 20 env steps.
+Stability: 64 tasks (all 16 corners + 48 sampled) x 300 steps of random actions without reset
+stayed finite with no diverged step (``iterations=1`` diverged in one task; the guard held it).
+Throughput of the full env step (``benchmarks/walker_throughput.py``): 8.05 M physics steps/s at
+16384 tasks on one H200, 6.8x the brax defaults (4 / 50, eulerdamp on) in the same run; eulerdamp
+on costs only ~5% there (7.66 M). A step whose physics produces a non-finite or exploding
+(``|qvel| > 1e3``) state is not kept: the state and observation stay those before the step, the
+reward is 0 and ``done`` is True, so no NaN reaches the outputs.
 
 ``reward_from_obs`` cannot see ``x``: it uses the trapezoid estimate
 ``(obs[8] + next_obs[8]) / 2`` of the mean forward velocity over the step (exact up to the
