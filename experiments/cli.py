@@ -5,7 +5,9 @@ Errors in the input end with one line on stderr and exit status 2 (usage) or 1 (
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import sys
+from pathlib import Path
 from typing import Callable, Sequence, TypeVar
 
 import tyro
@@ -14,6 +16,25 @@ from mwcnp_jax.io import FileFormatError
 from mwcnp_jax.pipeline import RunFolderError
 
 Config = TypeVar("Config")
+
+
+@dataclasses.dataclass(frozen=True)
+class RunOptions:
+    """Fields every experiment config has (each adds ``env``, ``norml``, ``cnp`` and ``eval``)."""
+
+    out: Path = Path("runs/experiment")
+    """Output folder (resumed if it holds a partial run of the same config)."""
+    seed: int = 0
+    overwrite: bool = False
+    """Replace a finished run in --out."""
+    meta_chunk_iterations: int = 100
+    """Meta-iterations per jitted chunk (one dataset shard and checkpoint per chunk)."""
+    prng_impl: str = "rbg"
+    """JAX PRNG for the run: rbg compiles several times faster than threefry on a CPU."""
+
+    def __post_init__(self):
+        if self.meta_chunk_iterations <= 0:
+            raise ValueError(f"meta_chunk_iterations must be positive, got {self.meta_chunk_iterations}")
 
 
 def parse_config(presets: dict[str, Config], argv: Sequence[str] | None, prog: str,

@@ -6,7 +6,7 @@ import dataclasses
 from pathlib import Path
 from typing import Sequence
 
-from experiments.cli import parse_config, run_main
+from experiments.cli import RunOptions, parse_config, run_main
 from mwcnp_jax.adapt import EvalConfig
 from mwcnp_jax.cnp import CNPConfig
 from mwcnp_jax.envs.point import PointEnv
@@ -26,27 +26,15 @@ SPEC = ExperimentSpec(
 
 
 @dataclasses.dataclass(frozen=True)
-class PointConfig:
+class PointConfig(RunOptions):
     """Point-agent experiment: NoRML meta-training, CNP, and the 1-rollout test protocol."""
 
     out: Path = Path("runs/point")
-    """Output folder (resumed if it holds a partial run of the same config)."""
-    seed: int = 0
-    overwrite: bool = False
-    """Replace a finished run in --out."""
     env: PointEnv = PointEnv()
     norml: NormlConfig = REFERENCE_CONFIGS["point_norml"]
     cnp: CNPConfig = CNPConfig(max_context=10, n_targets=32, batch_tasks=64, n_steps=3000,
                                steps_per_chunk=500)
     eval: EvalConfig = EvalConfig()
-    meta_chunk_iterations: int = 100
-    """Meta-iterations per jitted chunk (one dataset shard and checkpoint per chunk)."""
-    prng_impl: str = "rbg"
-    """JAX PRNG for the run: rbg compiles several times faster than threefry on a CPU."""
-
-    def __post_init__(self):
-        if self.meta_chunk_iterations <= 0:
-            raise ValueError(f"meta_chunk_iterations must be positive, got {self.meta_chunk_iterations}")
 
 
 PRESETS = {

@@ -102,7 +102,7 @@ def adapted_policies(
     one_real = first_transitions(jax.tree_util.tree_map(lambda x: x[:1], real), n_context_transitions)
 
     latent = cnp.latent(cnp_model, as_context(one_real))
-    sample = lambda k, obs, action: cnp.sample_next_obs(cnp_model, latent, k, obs, action)
+    sample = lambda k, obs, action: cnp.sample_transition(cnp_model, latent, k, obs, action)
     initial_obs = one_real.obs[0, 0]
     imagined = jax.vmap(lambda k: imagined_rollout(env, sample, act, k, initial_obs))(
         jax.random.split(imagine_key, n - 1)

@@ -6,6 +6,12 @@ predicted change ``s' - s`` are standardised with dataset statistics (:class:`No
 before training, never optimised): the mean is ``s + delta_mean + delta_std * mu_net`` and the
 scale ``delta_std * (softplus(sigma_raw) + min_sigma)``. The loss is the Gaussian NLL of the
 standardised targets, which differs from the NLL of ``s'`` by a constant.
+
+A termination head (one more decoder output, a logit) predicts whether the transition ended the
+episode, trained with binary cross-entropy on the dataset's ``done`` flags. Imagined rollouts end
+when it exceeds ``termination_threshold`` or when the environment's own rule fires on the
+predicted observation: the environment's rule alone cannot see a hidden state such as the true
+cart-pole angle.
 """
 
 from __future__ import annotations
@@ -39,6 +45,8 @@ class CNPConfig:
     steps_per_chunk: int = 500
     validation_fraction: float = 0.05
     validation_batches: int = 8
+    termination_weight: float = 1.0
+    termination_threshold: float = 0.5
 
     def __post_init__(self):
         for name in ("batch_tasks", "min_context", "max_context", "n_targets", "n_steps",
@@ -94,6 +102,7 @@ class CNPBatch(NamedTuple):
 
     context: ContextBatch
     target: ContextBatch
+    target_done: jax.Array  # [B, n_targets] bool: the target transition ended its episode
 
 
 def fit_normalizer(obs: np.ndarray, action: np.ndarray, next_obs: np.ndarray,
@@ -148,31 +157,54 @@ class CNP:
     def _standardised_prediction(self, model: CNPModel, latent, obs, action):
         x_obs, x_action = self._inputs(model.normalizer, obs, action)
         latent = jnp.broadcast_to(latent, (*obs.shape[:-1], latent.shape[-1]))
-        mu, sigma_raw = self.decoder.apply(model.net["decoder"], x_obs, x_action, latent)
-        return mu, jax.nn.softplus(sigma_raw) + self.cfg.min_sigma
+        mu, sigma_raw, done_logit = self.decoder.apply(model.net["decoder"], x_obs, x_action, latent)
+        return mu, jax.nn.softplus(sigma_raw) + self.cfg.min_sigma, done_logit
 
     def predict(self, model: CNPModel, latent: jax.Array, obs: jax.Array, action: jax.Array):
         """Next-observation Gaussian for ``obs [..., obs_dim]`` -> ``(mean, std)`` in obs units."""
         norm = model.normalizer
-        mu, sigma = self._standardised_prediction(model, latent, obs, action)
+        mu, sigma, _ = self._standardised_prediction(model, latent, obs, action)
         return obs + norm.delta_mean + norm.delta_std * mu, norm.delta_std * sigma
+
+    def termination_prob(self, model: CNPModel, latent, obs, action) -> jax.Array:
+        """Predicted probability that the transition ends the episode -> ``obs.shape[:-1]``."""
+        return jax.nn.sigmoid(self._standardised_prediction(model, latent, obs, action)[2])
 
     def sample_next_obs(self, model: CNPModel, latent, key, obs, action) -> jax.Array:
         mean, std = self.predict(model, latent, obs, action)
         return mean + std * jax.random.normal(key, mean.shape, mean.dtype)
 
-    def task_nll(self, model: CNPModel, context: ContextBatch, target: ContextBatch) -> jax.Array:
-        """Mean NLL per target transition (standardised units) for one task -> []."""
+    def sample_transition(self, model: CNPModel, latent, key, obs, action):
+        """A sampled next observation and the predicted termination -> ``(next_obs, done)``."""
+        norm = model.normalizer
+        mu, sigma, done_logit = self._standardised_prediction(model, latent, obs, action)
+        noise = jax.random.normal(key, mu.shape, mu.dtype)
+        next_obs = obs + norm.delta_mean + norm.delta_std * (mu + sigma * noise)
+        return next_obs, jax.nn.sigmoid(done_logit) > self.cfg.termination_threshold
+
+    def task_losses(self, model: CNPModel, context: ContextBatch, target: ContextBatch,
+                    target_done: jax.Array) -> tuple[jax.Array, jax.Array]:
+        """Mean NLL (standardised units) and termination cross-entropy per target -> ``([], [])``."""
         latent = self.latent(model, context)
-        mu, sigma = self._standardised_prediction(model, latent, target.obs, target.action)
+        mu, sigma, done_logit = self._standardised_prediction(model, latent, target.obs, target.action)
         norm = model.normalizer
         delta = (target.next_obs - target.obs - norm.delta_mean) / norm.delta_std
         nll = -gaussian_log_prob(mu, jnp.log(sigma), delta)
-        return jnp.sum(jnp.where(target.mask, nll, 0.0)) / jnp.maximum(jnp.sum(target.mask), 1)
+        bce = optax.sigmoid_binary_cross_entropy(done_logit, target_done.astype(done_logit.dtype))
+        count = jnp.maximum(jnp.sum(target.mask), 1)
+        mean = lambda x: jnp.sum(jnp.where(target.mask, x, 0.0)) / count
+        return mean(nll), mean(bce)
+
+    def losses(self, model: CNPModel, batch: CNPBatch) -> tuple[jax.Array, jax.Array]:
+        """Batch means of :meth:`task_losses` -> ``(nll, termination_bce)``."""
+        nll, bce = jax.vmap(lambda c, t, d: self.task_losses(model, c, t, d))(
+            batch.context, batch.target, batch.target_done)
+        return jnp.mean(nll), jnp.mean(bce)
 
     def loss(self, model: CNPModel, batch: CNPBatch) -> jax.Array:
-        """Mean over the batch's tasks of :meth:`task_nll` -> []."""
-        return jnp.mean(jax.vmap(lambda c, t: self.task_nll(model, c, t))(batch.context, batch.target))
+        """The training objective: NLL plus ``termination_weight`` times the cross-entropy."""
+        nll, bce = self.losses(model, batch)
+        return nll + self.cfg.termination_weight * bce
 
 
 class DeviceDataset(NamedTuple):
@@ -181,19 +213,25 @@ class DeviceDataset(NamedTuple):
     obs: jax.Array
     action: jax.Array
     next_obs: jax.Array
+    done: jax.Array  # [batches, M] bool
     n_valid: jax.Array  # [batches] int32
 
 
 def to_device_dataset(obs: np.ndarray, action: np.ndarray, next_obs: np.ndarray,
-                      mask: np.ndarray) -> DeviceDataset:
-    """Move ``[batches, M, ...]`` arrays to the device with each batch's valid rows first."""
+                      mask: np.ndarray, done: np.ndarray | None = None) -> DeviceDataset:
+    """Move ``[batches, M, ...]`` arrays to the device with each batch's valid rows first.
+
+    ``done`` (default all False) flags the transitions that ended their episode.
+    """
     mask = np.asarray(mask, bool)
+    done = np.zeros_like(mask) if done is None else np.asarray(done, bool) & mask
     order = np.argsort(~mask, axis=1, kind="stable")
-    take = lambda x: jnp.asarray(np.take_along_axis(x, order[..., None], axis=1))
+    take = lambda x: np.take_along_axis(x, order if x.ndim == 2 else order[..., None], axis=1)
     n_valid = mask.sum(1).astype(np.int32)
     if np.any(n_valid == 0):
         raise ValueError("a task batch of the dataset holds no valid transition")
-    return DeviceDataset(take(obs), take(action), take(next_obs), jnp.asarray(n_valid))
+    arrays = (take(obs), take(action), take(next_obs), take(done), n_valid)
+    return DeviceDataset(*map(jnp.asarray, arrays))
 
 
 def sample_batch(key: jax.Array, data: DeviceDataset, cfg: CNPConfig) -> CNPBatch:
@@ -206,13 +244,14 @@ def sample_batch(key: jax.Array, data: DeviceDataset, cfg: CNPConfig) -> CNPBatc
         u = jax.random.uniform(k, (cfg.batch_tasks, count))
         cols = jnp.minimum((u * n_valid[:, None]).astype(jnp.int32), n_valid[:, None] - 1)
         pick = lambda x: x[rows[:, None], cols]
-        return pick(data.obs), pick(data.action), pick(data.next_obs)
+        return pick(data.obs), pick(data.action), pick(data.next_obs), pick(data.done)
 
     n_context = jax.random.randint(size_key, (cfg.batch_tasks, 1), cfg.min_context, cfg.max_context + 1)
     context_mask = jnp.arange(cfg.max_context)[None, :] < n_context
-    context = ContextBatch(*draw(ctx_key, cfg.max_context), context_mask)
-    target = ContextBatch(*draw(tgt_key, cfg.n_targets), jnp.ones((cfg.batch_tasks, cfg.n_targets), bool))
-    return CNPBatch(context, target)
+    context = ContextBatch(*draw(ctx_key, cfg.max_context)[:3], context_mask)
+    *target, target_done = draw(tgt_key, cfg.n_targets)
+    target = ContextBatch(*target, jnp.ones((cfg.batch_tasks, cfg.n_targets), bool))
+    return CNPBatch(context, target, target_done)
 
 
 def make_cnp_optimizer(cfg: CNPConfig) -> optax.GradientTransformation:
@@ -245,13 +284,18 @@ class CNPTrainer:
             keep(opt_state, state.opt_state),
             state.step + 1,
         )
-        return new_state, {"nll": loss, "update_skipped": ~finite}
+        return new_state, {"loss": loss, "update_skipped": ~finite}
 
     def run(self, state: CNPTrainState, key: jax.Array, data: DeviceDataset, n_steps: int):
         """``n_steps`` training steps -> ``(state, metrics [n_steps])``."""
         return jax.lax.scan(lambda s, k: self.step(s, k, data), state, jax.random.split(key, n_steps))
 
+    def validation_losses(self, model: CNPModel, key: jax.Array, data: DeviceDataset):
+        """Mean ``(nll, termination_bce)`` over ``cfg.validation_batches`` batches from ``key``."""
+        keys = jax.random.split(key, self.cnp.cfg.validation_batches)
+        nll, bce = jax.vmap(lambda k: self.cnp.losses(model, sample_batch(k, data, self.cnp.cfg)))(keys)
+        return jnp.mean(nll), jnp.mean(bce)
+
     def validation_nll(self, model: CNPModel, key: jax.Array, data: DeviceDataset) -> jax.Array:
         """Mean NLL over ``cfg.validation_batches`` batches drawn with ``key`` -> []."""
-        keys = jax.random.split(key, self.cnp.cfg.validation_batches)
-        return jnp.mean(jax.vmap(lambda k: self.cnp.loss(model, sample_batch(k, data, self.cnp.cfg)))(keys))
+        return self.validation_losses(model, key, data)[0]

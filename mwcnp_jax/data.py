@@ -5,7 +5,7 @@ On disk a dataset is a folder::
     meta.json          format, version, environment, dimensions, counts, seed, library versions,
                        and the list of shards with their SHA-256
     shard_00000.npz    obs, next_obs [n, R, T, obs_dim] float32; action [n, R, T, act_dim] float32;
-    shard_00001.npz    mask [n, R, T] bool; task_id, iteration [n] int32;
+    shard_00001.npz    mask, done [n, R, T] bool; task_id, iteration [n] int32;
     ...                task_descriptor [n] float32 (diagnostics only: no model reads it)
 
 One row ``n`` is one task batch ``B_i``: the ``R`` logged rollouts of one task in one
@@ -29,7 +29,7 @@ from mwcnp_jax.io import FileFormatError, atomic_write_bytes, atomic_write_json,
 
 FORMAT = "mwcnp-offline-dataset"
 FORMAT_VERSION = 1
-SHARD_FIELDS = ("obs", "action", "next_obs", "mask", "task_id", "iteration", "task_descriptor")
+SHARD_FIELDS = ("obs", "action", "next_obs", "mask", "done", "task_id", "iteration", "task_descriptor")
 
 
 class DatasetError(FileFormatError):
@@ -43,6 +43,7 @@ class OfflineDataset(NamedTuple):
     action: np.ndarray
     next_obs: np.ndarray
     mask: np.ndarray  # [batches, R * T] bool: a real transition (not after termination)
+    done: np.ndarray  # [batches, R * T] bool: the transition ended its episode
     task_id: np.ndarray  # [batches]
     iteration: np.ndarray  # [batches]
     task_descriptor: np.ndarray  # [batches]
@@ -146,7 +147,7 @@ def _check_shard(shard: dict, meta: dict, where: str) -> None:
     r, t = meta["rollouts_per_batch"], meta["horizon"]
     expected = {
         "obs": (n, r, t, meta["obs_dim"]), "next_obs": (n, r, t, meta["obs_dim"]),
-        "action": (n, r, t, meta["act_dim"]), "mask": (n, r, t),
+        "action": (n, r, t, meta["act_dim"]), "mask": (n, r, t), "done": (n, r, t),
         "task_id": (n,), "iteration": (n,), "task_descriptor": (n,),
     }
     for key, shape in expected.items():
@@ -199,6 +200,7 @@ def load_dataset(root, *, env_name: str | None = None, obs_dim: int | None = Non
     flat = lambda x: x.reshape(x.shape[0], -1, *x.shape[3:])
     return OfflineDataset(
         obs=flat(arrays["obs"]), action=flat(arrays["action"]), next_obs=flat(arrays["next_obs"]),
-        mask=flat(arrays["mask"]), task_id=arrays["task_id"], iteration=arrays["iteration"],
+        mask=flat(arrays["mask"]), done=flat(arrays["done"]), task_id=arrays["task_id"],
+        iteration=arrays["iteration"],
         task_descriptor=arrays["task_descriptor"],
     )

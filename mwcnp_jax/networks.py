@@ -84,16 +84,23 @@ class CNPEncoder(nn.Module):
 
 
 class CNPDecoder(nn.Module):
-    """CNP decoder ``f([s, a] ++ r) -> (mu [obs_dim], sigma_raw [obs_dim])`` (ReLU MLP)."""
+    """CNP decoder ``f([s, a] ++ r) -> (mu, sigma_raw [obs_dim], termination_logit [])``.
+
+    The termination logit comes from a second MLP that also reads the predicted mean ``mu``:
+    whether an episode ends is a function of the next state.
+    """
 
     obs_dim: int
     hidden: Sequence[int] = (128, 128)
 
     @nn.compact
-    def __call__(self, obs, action, latent) -> tuple[jax.Array, jax.Array]:
+    def __call__(self, obs, action, latent) -> tuple[jax.Array, jax.Array, jax.Array]:
         x = jnp.concatenate([obs, action, latent], axis=-1)
         out = MLP(self.hidden, 2 * self.obs_dim, "relu")(x)
-        return out[..., : self.obs_dim], out[..., self.obs_dim :]
+        mu, sigma_raw = out[..., : self.obs_dim], out[..., self.obs_dim :]
+        head_input = jnp.concatenate([x, jax.lax.stop_gradient(mu)], axis=-1)
+        done_logit = MLP(self.hidden, 1, "relu")(head_input)[..., 0]
+        return mu, sigma_raw, done_logit
 
 
 def gaussian_log_prob(mean: jax.Array, log_std: jax.Array, x: jax.Array) -> jax.Array:

@@ -119,6 +119,7 @@ class TaskBatchLog(NamedTuple):
     action: jax.Array
     next_obs: jax.Array
     mask: jax.Array
+    done: jax.Array  # the transition ended its episode (and is valid)
     task_id: jax.Array  # [tasks] int32
 
 
@@ -370,7 +371,7 @@ class MetaTrainer:
             _log_subset(inner_batch, keep_n),
             _log_subset(outer_batch, keep_n),
         )
-        log = TaskBatchLog(both.obs, both.action, both.next_obs, both.mask, task_ids)
+        log = TaskBatchLog(both.obs, both.action, both.next_obs, both.mask, both.done & both.mask, task_ids)
         return new_state, metrics, log
 
     def run(self, state: MetaTrainState, key: jax.Array, n_steps: int):

@@ -177,6 +177,7 @@ def meta_train_stage(env: Environment, norml_cfg: NormlConfig, out: Path, seed: 
                                batch_log.task_id.shape[1]).astype(np.int32)
         writer.append(obs=flat(batch_log.obs), action=flat(batch_log.action),
                       next_obs=flat(batch_log.next_obs), mask=flat(batch_log.mask),
+                      done=flat(batch_log.done),
                       task_id=task_ids.astype(np.int32), iteration=iterations,
                       task_descriptor=descriptors)
         history.append(_chunk_summary(metrics, chunk))
@@ -198,8 +199,10 @@ def cnp_stage(env: Environment, cnp_cfg: CNPConfig, out: Path, seed: int):
     dataset = load_dataset(out / "dataset", env_name=env.name, obs_dim=env.obs_dim, act_dim=env.act_dim)
     train_set, val_set = dataset.split(cnp_cfg.validation_fraction)
     normalizer = fit_normalizer(train_set.obs, train_set.action, train_set.next_obs, train_set.mask)
-    train_data = to_device_dataset(train_set.obs, train_set.action, train_set.next_obs, train_set.mask)
-    val_data = to_device_dataset(val_set.obs, val_set.action, val_set.next_obs, val_set.mask)
+    train_data = to_device_dataset(train_set.obs, train_set.action, train_set.next_obs,
+                                   train_set.mask, train_set.done)
+    val_data = to_device_dataset(val_set.obs, val_set.action, val_set.next_obs, val_set.mask,
+                                 val_set.done)
     trainer = CNPTrainer(CNP(env.obs_dim, env.act_dim, cnp_cfg))
     root_key = jax.random.fold_in(jax.random.PRNGKey(seed), 1)
     state = trainer.init(jax.random.fold_in(root_key, 0), normalizer)
@@ -211,17 +214,21 @@ def cnp_stage(env: Environment, cnp_cfg: CNPConfig, out: Path, seed: int):
         done_chunks, history = meta["chunks_done"], meta["history"]
         log.info("cnp: resuming after chunk %d of %d", done_chunks, n_chunks)
     run_chunk = jax.jit(trainer.run, static_argnums=3)
-    validate = jax.jit(trainer.validation_nll)
-    val_key = jax.random.fold_in(root_key, 10**6)
+    validate = jax.jit(trainer.validation_losses)
+
+    def validation_row(model) -> dict:
+        nll, bce = validate(model, jax.random.fold_in(root_key, 10**6), val_data)
+        return {"validation_nll": float(nll), "validation_termination_bce": float(bce)}
+
     if not history:
-        history.append({"step": 0, "validation_nll": float(validate(state.model, val_key, val_data))})
+        history.append({"step": 0, **validation_row(state.model)})
     bar = tqdm(total=cnp_cfg.n_steps, initial=done_chunks * cnp_cfg.steps_per_chunk,
                desc="cnp", unit="step", dynamic_ncols=True)
     for chunk in range(done_chunks, n_chunks):
         n_steps = cnp_cfg.steps_per_chunk
         state, metrics = run_chunk(state, jax.random.fold_in(root_key, chunk + 1), train_data, n_steps)
         row = _chunk_summary(metrics, chunk)
-        row.update(step=int(state.step), validation_nll=float(validate(state.model, val_key, val_data)))
+        row.update(step=int(state.step), **validation_row(state.model))
         history.append(row)
         save_checkpoint(ckpt_path, state, {"chunks_done": chunk + 1, "history": history})
         _write_jsonl(out / "logs" / "cnp.jsonl", history)

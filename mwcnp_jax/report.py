@@ -65,8 +65,10 @@ def markdown_table(record: dict, spec) -> str:
     ]
     for row in record["rows"]:
         paper = spec.paper.get(row["setting"], {}).get(row["method"])
-        paper_text = f"{paper['mean']:.2f} +- {paper['std']:.2f} ({paper['median']:.2f})" if paper else "-"
-        paper_text = paper_text.replace("(nan)", "(-)")
+        paper_text = "-"
+        if paper:
+            median = "-" if paper.get("median") is None else f"{paper['median']:.2f}"
+            paper_text = f"{paper['mean']:.2f} +- {paper['std']:.2f} ({median})"
         worse = "-" if row["frac_worse_than_pre"] is None else f"{100 * row['frac_worse_than_pre']:.0f}%"
         lines.append(
             f"| {row['setting']} | {row['method']} | {row['mean']:.2f} +- {row['std']:.2f} "

@@ -72,33 +72,35 @@ def real_rollout(
     return unroll(step, act_fn, run_key, state, obs, horizon or env.horizon)
 
 
-def model_transition_fn(
-    env: Environment, sample_next_obs: Callable[[jax.Array, jax.Array, jax.Array], jax.Array]
-) -> TransitionFn:
-    """A transition function over observations from a next-observation sampler.
+ModelFn = Callable[[jax.Array, jax.Array, jax.Array], tuple[jax.Array, jax.Array]]
 
-    ``sample_next_obs(key, obs, action) -> next_obs``; reward and termination come from the
-    environment's own rules applied to the predicted observation.
+
+def model_transition_fn(env: Environment, sample_transition: ModelFn) -> TransitionFn:
+    """A transition function over observations from a learned model.
+
+    ``sample_transition(key, obs, action) -> (next_obs, model_done)``. The reward comes from the
+    environment's rule on the predicted observation; the episode ends when the model predicts
+    termination or the environment's own rule fires on the predicted observation.
     """
 
     def step(key, obs, action):
-        next_obs = sample_next_obs(key, obs, action)
+        next_obs, model_done = sample_transition(key, obs, action)
         reward = env.reward_from_obs(obs, action, next_obs)
-        return StepResult(next_obs, next_obs, reward, env.done_from_obs(next_obs))
+        return StepResult(next_obs, next_obs, reward, model_done | env.done_from_obs(next_obs))
 
     return step
 
 
 def imagined_rollout(
     env: Environment,
-    sample_next_obs: Callable[[jax.Array, jax.Array, jax.Array], jax.Array],
+    sample_transition: ModelFn,
     act_fn: ActFn,
     key: jax.Array,
     initial_obs: jax.Array,
     horizon: int | None = None,
 ) -> Transition:
     """One rollout in a learned model from ``initial_obs [obs_dim]`` -> Transition ``[T]``."""
-    step = model_transition_fn(env, sample_next_obs)
+    step = model_transition_fn(env, sample_transition)
     return unroll(step, act_fn, key, initial_obs, initial_obs, horizon or env.horizon)
 
 

@@ -14,6 +14,7 @@ def _shard(n=3, r=4, t=5, obs_dim=2, act_dim=2, seed=0):
         action=rng.normal(size=(n, r, t, act_dim)).astype(np.float32),
         next_obs=rng.normal(size=(n, r, t, obs_dim)).astype(np.float32),
         mask=rng.random((n, r, t)) > 0.2,
+        done=rng.random((n, r, t)) > 0.9,
         task_id=np.arange(n, dtype=np.int32),
         iteration=np.zeros(n, np.int32),
         task_descriptor=rng.normal(size=n).astype(np.float32),

@@ -1,0 +1,68 @@
+"""Cart-pole with a hidden angle-sensor bias (paper Fig. 3):
+``python -m experiments.cartpole [--preset quick]``.
+
+Two test settings: the adaptation reads only the first 5 or the first 50 transitions of one real
+rollout (NORML-1 and MWCNP's context); ORACLE reads 25 full real rollouts.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+from typing import Sequence
+
+from experiments.cli import RunOptions, parse_config, run_main
+from mwcnp_jax.adapt import EvalConfig
+from mwcnp_jax.cnp import CNPConfig
+from mwcnp_jax.envs.cartpole import CartpoleEnv
+from mwcnp_jax.norml import REFERENCE_CONFIGS, NormlConfig
+from mwcnp_jax.pipeline import ExperimentSpec, Setting, run_experiment
+
+SPEC = ExperimentSpec(
+    metric="post_update_return",
+    settings=(Setting("5-tuples", 5), Setting("50-tuples", 50)),
+    paper={
+        "5-tuples": {"MWCNP": {"mean": 386.44, "std": 159.27, "median": None},
+                     "NORML-1": {"mean": 110.11, "std": 138.97, "median": None}},
+        "50-tuples": {"MWCNP": {"mean": 447.67, "std": 113.97, "median": None},
+                      "NORML-1": {"mean": 302.33, "std": 159.27, "median": None}},
+    },
+    figures=("per_task_bars", "metric_vs_task_parameter"),
+)
+
+# One pre-update and one post-update rollout of every task batch go to the dataset: at 1000
+# iterations x 10 tasks x 2 x 500 steps that is at most 1e7 transitions, about 400 MB.
+CARTPOLE_NORML = dataclasses.replace(REFERENCE_CONFIGS["cartpole_norml"], log_rollouts_per_phase=1)
+
+
+@dataclasses.dataclass(frozen=True)
+class CartpoleConfig(RunOptions):
+    """Cart-pole experiment: NoRML meta-training, CNP with a termination head, 5/50-tuple tests."""
+
+    out: Path = Path("runs/cartpole")
+    env: CartpoleEnv = CartpoleEnv()
+    norml: NormlConfig = CARTPOLE_NORML
+    cnp: CNPConfig = CNPConfig(max_context=50, n_targets=64, batch_tasks=64, n_steps=4000,
+                               steps_per_chunk=500)
+    eval: EvalConfig = EvalConfig()
+
+
+PRESETS = {
+    "paper": CartpoleConfig(),
+    "quick": CartpoleConfig(
+        out=Path("runs/cartpole_quick"),
+        norml=dataclasses.replace(CARTPOLE_NORML, n_iterations=40, rollouts_per_task=5),
+        cnp=CNPConfig(max_context=50, n_targets=32, batch_tasks=32, n_steps=400, steps_per_chunk=200),
+        eval=EvalConfig(n_seeds=2, n_eval_rollouts=5),
+        meta_chunk_iterations=20,
+    ),
+}
+
+
+def main(argv: Sequence[str] | None = None) -> None:
+    cfg = parse_config(PRESETS, argv, prog="python -m experiments.cartpole")
+    run_main(cfg, lambda: run_experiment(cfg, SPEC))
+
+
+if __name__ == "__main__":
+    main()
