@@ -5,7 +5,10 @@ Errors in the input end with one line on stderr and exit status 2 (usage) or 1 (
 from __future__ import annotations
 
 import argparse
+import contextlib
 import dataclasses
+import io
+import re
 import sys
 from pathlib import Path
 from typing import Callable, Sequence, TypeVar
@@ -13,7 +16,7 @@ from typing import Callable, Sequence, TypeVar
 import tyro
 
 from mwcnp_jax.io import FileFormatError
-from mwcnp_jax.pipeline import RunFolderError
+from mwcnp_jax.pipeline import NumericalFaultError, RunFolderError
 
 Config = TypeVar("Config")
 
@@ -49,10 +52,29 @@ def parse_config(presets: dict[str, Config], argv: Sequence[str] | None, prog: s
     default = presets[known.preset]
     description = (f"Presets (--preset NAME, default {default_preset}): {', '.join(presets)}. "
                    f"Flags below show the values of preset {known.preset!r}.")
+    captured = io.StringIO()
     try:
-        return tyro.cli(type(default), default=default, args=rest, prog=prog, description=description)
+        with contextlib.redirect_stderr(captured):
+            return tyro.cli(type(default), default=default, args=rest, prog=prog, description=description)
     except ValueError as err:  # a config's own validation (e.g. a negative size)
         fail(str(err), status=2)
+    except SystemExit as exit_:
+        if exit_.code in (0, None):
+            sys.stderr.write(captured.getvalue())
+            raise
+        fail(_first_error_line(captured.getvalue()), status=2)
+
+
+def _first_error_line(tyro_message: str) -> str:
+    """tyro's boxed usage error (unicode or ASCII box) as one line: ``title: first line``."""
+    edges = "│|╭╰╮╯+ "
+    lines = [line.strip().strip(edges) for line in tyro_message.splitlines()]
+    lines = [line for line in lines if line.strip("─-= ")]
+    if not lines:
+        return "invalid command line"
+    title = lines[0].strip("─- ")
+    body = lines[1].strip() if len(lines) > 1 else ""
+    return body if body.startswith(title) or not title else f"{title}: {body}" if body else title
 
 
 def fail(message: str, status: int = 1):
@@ -70,12 +92,15 @@ def run_main(cfg, run: Callable[[], object]) -> None:
              status=2)
     import jax
 
+    previous_impl = jax.config.jax_default_prng_impl
     jax.config.update("jax_default_prng_impl", cfg.prng_impl)
     try:
         run()
-    except (RunFolderError, FileFormatError, ValueError) as err:
+    except (RunFolderError, FileFormatError, NumericalFaultError, ValueError) as err:
         fail(str(err))
     except OSError as err:
         fail(f"{err.strerror or err}: {getattr(err, 'filename', '') or ''}".rstrip(": "))
     except KeyboardInterrupt:
         fail("interrupted; run the same command again to resume", status=130)
+    finally:
+        jax.config.update("jax_default_prng_impl", previous_impl)

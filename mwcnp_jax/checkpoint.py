@@ -11,6 +11,8 @@ import json
 from pathlib import Path
 from typing import Any
 
+import jax
+import numpy as np
 from flax import serialization
 
 from mwcnp_jax.io import FileFormatError, atomic_write_bytes, sha256_bytes
@@ -53,4 +55,8 @@ def load_checkpoint(path, target: Any) -> tuple[Any, dict]:
         tree = serialization.from_bytes(target, payload)
     except Exception as err:
         raise FileFormatError(f"checkpoint {path} does not match the expected model ({err})") from None
+    want = [np.shape(x) for x in jax.tree_util.tree_leaves(target)]
+    got = [np.shape(x) for x in jax.tree_util.tree_leaves(tree)]
+    if want != got:
+        raise FileFormatError(f"checkpoint {path} holds arrays of other shapes than this config's model")
     return tree, json.loads(record["meta"])

@@ -44,6 +44,22 @@ class RunFolderError(ValueError):
     """The output folder cannot be used for this run."""
 
 
+class NumericalFaultError(RuntimeError):
+    """Training produced non-finite updates; the last good checkpoint is kept."""
+
+
+def _check_skipped(stage: str, metrics: dict, chunk: int) -> None:
+    skipped = int(np.sum(jax.device_get(metrics["update_skipped"])))
+    total = int(np.size(metrics["update_skipped"]))
+    if skipped:
+        log.warning("%s chunk %d: %d of %d updates skipped for non-finite gradients", stage, chunk, skipped, total)
+    if skipped * 2 > total:
+        raise NumericalFaultError(
+            f"{stage}: {skipped} of {total} updates in chunk {chunk} had non-finite gradients; "
+            "stopped, keeping the last good checkpoint"
+        )
+
+
 @dataclasses.dataclass(frozen=True)
 class Setting:
     """One test setting: a name and how many real transitions the adaptation may read."""
@@ -169,6 +185,7 @@ def meta_train_stage(env: Environment, norml_cfg: NormlConfig, out: Path, seed: 
     for chunk in range(done_chunks, n_chunks):
         n_steps = chunk_iterations
         state, metrics, batch_log = run_chunk(state, jax.random.fold_in(root_key, chunk + 1), n_steps)
+        _check_skipped("meta-train", metrics, chunk)
         batch_log = jax.device_get(batch_log)
         flat = lambda x: x.reshape(-1, *x.shape[2:])
         task_ids = flat(batch_log.task_id)
@@ -227,6 +244,7 @@ def cnp_stage(env: Environment, cnp_cfg: CNPConfig, out: Path, seed: int):
     for chunk in range(done_chunks, n_chunks):
         n_steps = cnp_cfg.steps_per_chunk
         state, metrics = run_chunk(state, jax.random.fold_in(root_key, chunk + 1), train_data, n_steps)
+        _check_skipped("cnp", metrics, chunk)
         row = _chunk_summary(metrics, chunk)
         row.update(step=int(state.step), **validation_row(state.model))
         history.append(row)
@@ -255,12 +273,31 @@ def evaluate_stage(env: Environment, norml_cfg: NormlConfig, cnp_cfg: CNPConfig,
     return results
 
 
+def validate_config(cfg, spec: ExperimentSpec) -> None:
+    """Refuse settings that cannot work, before any work is done."""
+    batch_size = 2 * cfg.norml.logged_rollouts_per_phase * cfg.env.horizon
+    if cfg.cnp.max_context > batch_size:
+        raise ValueError(f"cnp.max_context={cfg.cnp.max_context} exceeds the {batch_size} transitions "
+                         "logged per task batch")
+    for setting in spec.settings:
+        n = setting.n_context_transitions
+        if n is not None and not 0 < n <= cfg.env.horizon:
+            raise ValueError(f"setting {setting.name} reads {n} transitions; the horizon is {cfg.env.horizon}")
+    if cfg.norml.n_iterations % cfg.meta_chunk_iterations:
+        raise ValueError(f"norml.n_iterations={cfg.norml.n_iterations} is not a multiple of "
+                         f"meta_chunk_iterations={cfg.meta_chunk_iterations}")
+    if cfg.cnp.n_steps % cfg.cnp.steps_per_chunk:
+        raise ValueError(f"cnp.n_steps={cfg.cnp.n_steps} is not a multiple of "
+                         f"cnp.steps_per_chunk={cfg.cnp.steps_per_chunk}")
+
+
 def run_experiment(cfg, spec: ExperimentSpec) -> dict:
     """Run (or resume) the whole protocol for ``cfg`` -> the results record also saved to disk.
 
     ``cfg`` is an experiment config with fields ``out, seed, overwrite, env, norml, cnp, eval,
     meta_chunk_iterations``.
     """
+    validate_config(cfg, spec)
     out = Path(cfg.out)
     resuming = prepare_run_folder(out, cfg, cfg.overwrite)
     _setup_logging(out)

@@ -85,8 +85,11 @@ def model_transition_fn(env: Environment, sample_transition: ModelFn) -> Transit
 
     def step(key, obs, action):
         next_obs, model_done = sample_transition(key, obs, action)
-        reward = env.reward_from_obs(obs, action, next_obs)
-        return StepResult(next_obs, next_obs, reward, model_done | env.done_from_obs(next_obs))
+        finite = jnp.all(jnp.isfinite(next_obs))  # a non-finite prediction ends the rollout
+        next_obs = jnp.where(finite, next_obs, obs)
+        reward = jnp.where(finite, env.reward_from_obs(obs, action, next_obs), 0.0)
+        done = model_done | env.done_from_obs(next_obs) | ~finite
+        return StepResult(next_obs, next_obs, reward, done)
 
     return step
 

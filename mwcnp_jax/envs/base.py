@@ -84,6 +84,13 @@ class Environment(abc.ABC):
     def done_from_obs(self, next_obs: jax.Array) -> jax.Array:
         """The termination rule applied to an observation (for imagined transitions) -> [] bool."""
 
+    def validate(self) -> None:
+        """Refuse impossible static settings with a message naming the field."""
+        if self.horizon <= 0:
+            raise ValueError(f"env.horizon must be positive, got {self.horizon}")
+        if self.n_tasks <= len(self.target_task_ids):
+            raise ValueError(f"env has {self.n_tasks} tasks: none left for meta-training")
+
     def describe_tasks(self, params: PyTree) -> jax.Array:
         """A scalar per task for plots and diagnostics (never read by a model) -> [n]."""
         leaves = jax.tree_util.tree_leaves(params)

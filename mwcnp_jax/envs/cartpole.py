@@ -86,6 +86,11 @@ class CartpoleEnv(Environment):
     n_target_tasks: int = 10
     task_parameter_label: str = "sensor bias (degrees)"
 
+    def __post_init__(self):
+        if not 0 < self.n_target_tasks < self.num_tasks:
+            raise ValueError(f"env.n_target_tasks must be in (0, num_tasks), got {self.n_target_tasks}")
+        self.validate()
+
     @property
     def n_tasks(self) -> int:
         return self.num_tasks

@@ -57,6 +57,11 @@ class PointEnv(Environment):
     num_tasks: int = 5000
     target_stride: int = 500
 
+    def __post_init__(self):
+        if self.target_stride <= 0:
+            raise ValueError(f"env.target_stride must be positive, got {self.target_stride}")
+        self.validate()
+
     @property
     def n_tasks(self) -> int:
         return self.num_tasks

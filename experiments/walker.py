@@ -1,0 +1,75 @@
+"""Walker2d with random masses, inertias, frictions and damping, in MJX (paper Fig. 4, Table 3):
+``python -m experiments.walker [--preset quick]``.
+
+No reference NoRML config exists for the Walker. The default below was chosen from the nearest
+reference (HalfCheetah: gamma 0.99, whitened returns) and the cart-pole config (learned
+per-parameter inner rates and offset), with all 40 meta-training tasks in every iteration so the
+GPU runs 1000 environments per rollout phase. Horizon 200 (PEARL / ProMP); ``--env.horizon
+1000`` gives the longer episodes the paper's returns suggest.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+from typing import Sequence
+
+from experiments.cli import RunOptions, parse_config, run_main
+from mwcnp_jax.adapt import EvalConfig
+from mwcnp_jax.cnp import CNPConfig
+from mwcnp_jax.envs.walker import WalkerEnv
+from mwcnp_jax.norml import NormlConfig
+from mwcnp_jax.pipeline import ExperimentSpec, Setting, run_experiment
+
+SPEC = ExperimentSpec(
+    metric="post_update_return",
+    settings=(Setting("1-rollout"),),
+    paper={"1-rollout": {
+        "MWCNP": {"mean": 1389.43, "std": 862.32, "median": 1115.65},
+        "NORML-1": {"mean": 1217.93, "std": 810.48, "median": 944.86},
+        "ORACLE": {"mean": 1268.46, "std": 878.26, "median": 956.25},
+    }},
+    figures=("violins", "per_task_bars"),
+)
+
+WALKER_NORML = NormlConfig(
+    gamma=0.99, inner_lr=1e-3, learn_inner_lr=True, use_offset=True, outer_lr=1e-3,
+    log_std_init=-1.0, n_iterations=200, tasks_per_iteration=40, rollouts_per_task=25,
+    whiten_advantages=True, max_grad_norm=10.0, log_rollouts_per_phase=1,
+)
+
+
+@dataclasses.dataclass(frozen=True)
+class WalkerConfig(RunOptions):
+    """Walker experiment: NoRML on 40 meta-training tasks, tested on 100 unseen tasks."""
+
+    out: Path = Path("runs/walker")
+    env: WalkerEnv = WalkerEnv()
+    norml: NormlConfig = WALKER_NORML
+    cnp: CNPConfig = CNPConfig(max_context=200, n_targets=64, batch_tasks=64, n_steps=4000,
+                               steps_per_chunk=1000)
+    eval: EvalConfig = EvalConfig()
+    meta_chunk_iterations: int = 20
+
+
+PRESETS = {
+    "paper": WalkerConfig(),
+    "quick": WalkerConfig(
+        out=Path("runs/walker_quick"),
+        env=WalkerEnv(horizon=30, num_target_tasks=4),
+        norml=dataclasses.replace(WALKER_NORML, n_iterations=4, tasks_per_iteration=4,
+                                  rollouts_per_task=4),
+        cnp=CNPConfig(max_context=30, n_targets=16, batch_tasks=8, n_steps=100, steps_per_chunk=50),
+        eval=EvalConfig(n_seeds=1, n_eval_rollouts=2, n_adaptation_rollouts=4),
+        meta_chunk_iterations=2,
+    ),
+}
+
+
+def main(argv: Sequence[str] | None = None) -> None:
+    cfg = parse_config(PRESETS, argv, prog="python -m experiments.walker")
+    run_main(cfg, lambda: run_experiment(cfg, SPEC))
+
+
+if __name__ == "__main__":
+    main()
