@@ -1,0 +1,205 @@
+"""A brax ``Env`` face for the random-parameter Walker2d of ``walker.py``.
+
+``BraxWalker`` drives ``WalkerEnv`` through brax's interface: ``reset(rng) -> State`` and
+``step(state, action) -> State``. Physics, reward, termination and the divergence guard are
+``WalkerEnv.reset`` / ``WalkerEnv.step``; this module only repackages their results.
+
+The task enters the way brax's domain randomisation expects: the env's ``sys`` attribute is the
+task's ``WalkerParams`` (the per-element multipliers of one task; the nominal walker, all ones,
+by default). ``walker_randomization_fn(env, task_ids)`` builds the ``randomization_fn`` that
+``brax.envs.wrappers.training.wrap`` and ``brax.training.agents.ppo.train`` take: it returns a
+``WalkerParams`` batch with a leading env axis and ``in_axes`` of 0 on every leaf, and
+``DomainRandomizationVmapWrapper`` swaps one row into ``env.sys`` inside its ``vmap``.
+
+Why ``Env`` and not ``PipelineEnv``: ``PipelineEnv`` needs ``sys`` to be a ``brax.base.System``
+stepped by brax's own pipeline (``brax.mjx.pipeline``), which would step the nominal model with
+brax's solver settings and bypass ``WalkerEnv.step`` (its per-task model, solver options, reward,
+done rule and divergence guard). With ``sys`` = ``WalkerParams`` the per-task model is built by
+``WalkerEnv.task_model`` inside ``WalkerEnv.step`` exactly as in the rest of the library.
+
+``compat_device_put_replicated()`` is a context manager for running brax's trainers under
+jax >= 0.10, where ``jax.device_put_replicated`` is gone (brax issue #671); see its docstring.
+"""
+
+from __future__ import annotations
+
+import contextlib
+from typing import Callable, Optional
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from brax.envs.base import Env, State
+from jax.sharding import Mesh, NamedSharding, PartitionSpec
+
+from mwcnp_jax.envs.walker import WalkerEnv, WalkerParams, WalkerState
+
+
+def nominal_params() -> WalkerParams:
+    """The nominal walker's multipliers (all ones), unbatched."""
+    from mwcnp_jax.envs.walker import NBODY, NGEOM, NV
+
+    return WalkerParams(
+        body_mass=jnp.ones(NBODY, jnp.float32),
+        body_inertia=jnp.ones((NBODY, 3), jnp.float32),
+        geom_friction=jnp.ones((NGEOM, 3), jnp.float32),
+        dof_damping=jnp.ones(NV, jnp.float32),
+    )
+
+
+class BraxWalker(Env):
+    """``WalkerEnv`` as a ``brax.envs.base.Env``.
+
+    Args:
+      walker: the ``WalkerEnv`` configuration (solver, timing, task seed) to drive.
+      task_id: if given, ``sys`` starts as that task's parameters instead of the nominal walker
+        (the task used when the env is run without a ``randomization_fn``).
+
+    ``sys``: the current task's ``WalkerParams`` (unbatched). Brax's domain-randomisation wrapper
+    replaces it with one row of its batch while tracing ``reset`` / ``step``.
+
+    ``State``: ``pipeline_state`` is the ``WalkerState`` (``qpos``, ``qvel``, solver warm
+    start); ``obs [17]``, ``reward []`` and ``done []`` (float32, 1.0 when ``WalkerEnv.step``
+    reports termination or divergence) are ``WalkerEnv``'s; ``info['rng']`` is a key split on
+    every step and handed to ``WalkerEnv.step`` (which currently ignores it); ``metrics`` is
+    empty. The horizon is not enforced here: ``EpisodeWrapper`` (``wrap(episode_length=...)``)
+    does that.
+    """
+
+    def __init__(self, walker: WalkerEnv | None = None, task_id: int | None = None):
+        self.walker = WalkerEnv() if walker is None else walker
+        # Build (and cache) the nominal MJX model now, outside any trace. ``WalkerEnv.nominal``
+        # is an lru_cache filled under ``jax.ensure_compile_time_eval``; if its first call
+        # happens inside ``jax.pmap`` (brax's trainers pmap ``reset`` first), a few scalar
+        # leaves (``opt.timestep``, ``opt.tolerance``, ``stat.meanmass``, ...) keep the pmap's
+        # manual abstract mesh in their aval, and a later plain ``jit`` that mixes them with
+        # mesh-sharded arrays fails with "Mesh for all inputs should be equal".
+        self.walker.nominal()
+        if task_id is None:
+            self.sys = nominal_params()
+        else:
+            self.sys = jax.tree_util.tree_map(
+                lambda x: x[0], self.walker.task_params(jnp.asarray([task_id]))
+            )
+
+    def reset(self, rng: jax.Array) -> State:
+        key_reset, key_next = jax.random.split(rng)
+        pipeline_state, obs = self.walker.reset(key_reset, self.sys)
+        zero = jnp.zeros((), jnp.float32)
+        return State(
+            pipeline_state=pipeline_state,
+            obs=obs,
+            reward=zero,
+            done=zero,
+            metrics={},
+            info={"rng": key_next},
+        )
+
+    def step(self, state: State, action: jax.Array) -> State:
+        key_step, key_next = jax.random.split(state.info["rng"])
+        result = self.walker.step(key_step, state.pipeline_state, action, self.sys)
+        info = dict(state.info)
+        info["rng"] = key_next
+        return state.replace(
+            pipeline_state=result.state,
+            obs=result.obs,
+            reward=result.reward.astype(jnp.float32),
+            done=result.done.astype(jnp.float32),
+            info=info,
+        )
+
+    @property
+    def observation_size(self) -> int:
+        return self.walker.obs_dim
+
+    @property
+    def action_size(self) -> int:
+        return self.walker.act_dim
+
+    @property
+    def backend(self) -> str:
+        return "mjx"
+
+    @property
+    def dt(self) -> float:
+        """Seconds per env step."""
+        return self.walker.dt
+
+
+def tiled_task_ids(task_ids, batch_size: int) -> np.ndarray:
+    """The task of each of ``batch_size`` envs: env ``i`` runs ``task_ids[i % len(task_ids)]``."""
+    task_ids = np.asarray(task_ids, np.int32).reshape(-1)
+    if task_ids.size == 0:
+        raise ValueError("task_ids is empty")
+    return task_ids[np.arange(batch_size) % task_ids.size]
+
+
+def walker_randomization_fn(
+    env: BraxWalker | WalkerEnv, task_ids
+) -> Callable[..., tuple[WalkerParams, WalkerParams]]:
+    """A brax ``randomization_fn`` that gives each env one of ``task_ids``'s tasks.
+
+    Returns ``randomize(sys, rng=None) -> (params [batch, ...], in_axes)``. The batch size is
+    ``rng.shape[0]`` when ``rng`` is given (``ppo.train`` passes ``rng`` with one key per env of
+    a device) and ``len(task_ids)`` otherwise; env ``i`` runs ``task_ids[i % len(task_ids)]``
+    (``tiled_task_ids``). The keys are not used: tasks are the library's fixed task universe
+    (``WalkerEnv.task_params``), not fresh random draws. The incoming ``sys`` is replaced, not
+    multiplied. ``in_axes`` is a ``WalkerParams`` with 0 on every leaf.
+
+    Use with ``brax.envs.wrappers.training.wrap(env, ..., randomization_fn=randomize)`` (the
+    ``reset`` rng batch must then have ``len(task_ids)`` keys) or
+    ``ppo.train(env, ..., randomization_fn=randomize)``.
+    """
+    walker = env.walker if isinstance(env, BraxWalker) else env
+    base_ids = np.asarray(task_ids, np.int32).reshape(-1)
+
+    def randomize(sys, rng: Optional[jax.Array] = None):
+        del sys
+        batch = base_ids.size if rng is None else int(rng.shape[0])
+        params = walker.task_params(jnp.asarray(tiled_task_ids(base_ids, batch)))
+        in_axes = jax.tree_util.tree_map(lambda _: 0, params)
+        return params, in_axes
+
+    return randomize
+
+
+def _device_put_replicated(x, devices):
+    """The removed ``jax.device_put_replicated``: stack ``len(devices)`` copies of every leaf on
+    a new leading axis sharded one copy per device (what ``jax.pmap`` consumes)."""
+    devices = list(devices)
+    sharding = NamedSharding(Mesh(np.array(devices), ("devices",)), PartitionSpec("devices"))
+    return jax.tree_util.tree_map(
+        lambda leaf: jax.device_put(jnp.stack([jnp.asarray(leaf)] * len(devices)), sharding), x
+    )
+
+
+@contextlib.contextmanager
+def compat_device_put_replicated():
+    """Provide ``jax.device_put_replicated`` only while the ``with`` block runs.
+
+    brax 0.14's trainers (``ppo``, ``sac``, ``apg``, ``brax.training.pmap``) call
+    ``jax.device_put_replicated``, which jax 0.10 removed (brax issue #671). Inside the block the
+    name is bound on the ``jax`` module to ``_device_put_replicated`` (``jax.device_put`` with a
+    ``NamedSharding`` over the devices); on exit the binding is removed again, so code outside
+    sees jax unchanged. If jax still provides the function, nothing is touched. Not thread-safe:
+    the binding is process-wide while the block runs.
+    """
+    if "device_put_replicated" in vars(jax):
+        yield
+        return
+    jax.device_put_replicated = _device_put_replicated
+    try:
+        yield
+    finally:
+        del jax.device_put_replicated
+
+
+__all__ = [
+    "BraxWalker",
+    "WalkerParams",
+    "WalkerState",
+    "compat_device_put_replicated",
+    "nominal_params",
+    "tiled_task_ids",
+    "walker_randomization_fn",
+]
