@@ -69,9 +69,11 @@ def cnp_config(batch_tasks: int) -> CNPConfig:
 # ---------------------------------------------------------------- variants (benchmark-only)
 
 
-def _layers(tree) -> list[dict]:
-    mlp = tree["params"]["MLP_0"]
-    return [mlp[f"Dense_{i}"] for i in range(len(mlp))]
+def _mlps(tree) -> list[list[dict]]:
+    """The Dense layers of each ``MLP_k`` of a flax param tree, in order."""
+    params = tree["params"]
+    names = sorted((k for k in params if k.startswith("MLP_")), key=lambda k: int(k.split("_")[1]))
+    return [[params[n][f"Dense_{i}"] for i in range(len(params[n]))] for n in names]
 
 
 def _mlp(layers, x, dtype, first=None):
@@ -86,10 +88,24 @@ def _mlp(layers, x, dtype, first=None):
     return x
 
 
+def _first_layer_split(layer, pieces, dtype):
+    """``concat(pieces) W + b`` as a sum of per-piece products; a piece ``(x, per_task=True)``
+    (``[B, n]``) is multiplied once per task and broadcast over the targets."""
+    k, b = layer["kernel"].astype(dtype), layer["bias"].astype(dtype)
+    total, row = b, 0
+    for x, per_task in pieces:
+        w = k[row: row + x.shape[-1]]
+        row += x.shape[-1]
+        y = jnp.dot(x.astype(dtype), w)
+        total = total + (y[:, None, :] if per_task else y)
+    return total
+
+
 def variant_loss(cnp: CNP, net, norm, batch, dtype, split: bool):
-    """The library's CNP loss written out, with the decoder split and/or a compute dtype."""
+    """The library's CNP loss written out (decoder + termination head, as ``networks.CNPDecoder``),
+    with the decoder's latent input split out and/or a compute dtype."""
     ctx, tgt = batch.context, batch.target
-    enc, dec = _layers(net["encoder"]), _layers(net["decoder"])
+    (enc,), dec = _mlps(net["encoder"]), _mlps(net["decoder"])
     x_ctx = jnp.concatenate([(ctx.obs - norm.obs_mean) / norm.obs_std,
                              (ctx.action - norm.action_mean) / norm.action_std,
                              (ctx.next_obs - ctx.obs - norm.delta_mean) / norm.delta_std], -1)
@@ -98,25 +114,33 @@ def variant_loss(cnp: CNP, net, norm, batch, dtype, split: bool):
     latent = jnp.sum(codes * w, axis=1) / jnp.maximum(jnp.sum(w, axis=1), 1.0)  # [B, latent]
     x_tgt = jnp.concatenate([(tgt.obs - norm.obs_mean) / norm.obs_std,
                              (tgt.action - norm.action_mean) / norm.action_std], -1)
+    d = cnp.obs_dim
     if split:
-        d = x_tgt.shape[-1]
-        k0, b0 = dec[0]["kernel"].astype(dtype), dec[0]["bias"].astype(dtype)
-        per_task = jnp.dot(latent.astype(dtype), k0[d:]) + b0  # [B, hidden], once per task
-        first = jnp.dot(x_tgt.astype(dtype), k0[:d]) + per_task[:, None, :]
-        out = _mlp(dec, None, dtype, first=first)
+        out = _mlp(dec[0], None, dtype, first=_first_layer_split(
+            dec[0][0], [(x_tgt, False), (latent, True)], dtype))
     else:
         lat = jnp.broadcast_to(latent[:, None, :], (*x_tgt.shape[:-1], latent.shape[-1]))
-        out = _mlp(dec, jnp.concatenate([x_tgt, lat], -1), dtype)
+        x_full = jnp.concatenate([x_tgt, lat], -1)
+        out = _mlp(dec[0], x_full, dtype)
     out = out.astype(jnp.float32)
-    d = cnp.obs_dim
     mu, sigma = out[..., :d], jax.nn.softplus(out[..., d: 2 * d]) + cnp.cfg.min_sigma
     delta = (tgt.next_obs - tgt.obs - norm.delta_mean) / norm.delta_std
     count = jnp.maximum(jnp.sum(tgt.mask, -1), 1)
     task_mean = lambda x: jnp.sum(jnp.where(tgt.mask, x, 0.0), -1) / count
     loss = jnp.mean(task_mean(-gaussian_log_prob(mu, jnp.log(sigma), delta)))
-    if out.shape[-1] > 2 * d:  # the termination head, when the library's decoder has one
+    if len(dec) > 1:  # the termination head: an MLP on [s, a, r, stop_gradient(mu)]
+        mu_in = jax.lax.stop_gradient(mu)
+        if split:
+            first = _first_layer_split(dec[1][0], [(x_tgt, False), (latent, True), (mu_in, False)], dtype)
+            logit = _mlp(dec[1], None, dtype, first=first)
+        else:
+            logit = _mlp(dec[1], jnp.concatenate([x_full, mu_in], -1), dtype)
+        bce = optax.sigmoid_binary_cross_entropy(logit[..., 0].astype(jnp.float32),
+                                                 batch.target_done.astype(jnp.float32))
+        loss = loss + cnp.cfg.termination_weight * jnp.mean(task_mean(bce))
+    elif out.shape[-1] > 2 * d:  # an older decoder layout: the logit as one more output
         bce = optax.sigmoid_binary_cross_entropy(out[..., 2 * d], batch.target_done.astype(jnp.float32))
-        loss = loss + getattr(cnp.cfg, "termination_weight", 1.0) * jnp.mean(task_mean(bce))
+        loss = loss + cnp.cfg.termination_weight * jnp.mean(task_mean(bce))
     return loss
 
 
@@ -181,47 +205,47 @@ def variant_step(cnp: CNP, dtype, split: bool, packed: bool):
 # ---------------------------------------------------------------- floors
 
 
-def decoder_out_dim(obs_dim: int, act_dim: int, cfg: CNPConfig) -> int:
-    """Width of the library decoder's output layer (2 obs_dim, plus a termination logit if any)."""
+def net_shapes(obs_dim: int, act_dim: int, cfg: CNPConfig) -> dict:
+    """``{"encoder": [[(fan_in, width), ...] per MLP], "decoder": ...}`` of the library's CNP."""
     normalizer, _ = synthetic(obs_dim, act_dim, n_batches=1, per_batch=2)
     shapes = jax.eval_shape(lambda: CNP(obs_dim, act_dim, cfg).init(jax.random.PRNGKey(0), normalizer))
-    layers = _layers(shapes.net["decoder"])
-    return layers[-1]["kernel"].shape[-1]
+    return {part: [[l["kernel"].shape for l in mlp] for mlp in _mlps(shapes.net[part])]
+            for part in ("encoder", "decoder")}
 
 
 def traffic_and_flops(batch_tasks: int, obs_dim: int, act_dim: int, cfg: CNPConfig,
                       split: bool = False, bytes_per_activation: int = 4) -> dict:
     """A memory-traffic floor and the FLOPs of one training step (see RESULTS.md).
 
-    Activations: every layer input/output tensor kept for the backward pass, counted 5 times
-    (forward: written once, read once by the next op; backward: read once; its gradient written
-    once and read once). Parameters: read in forward and backward, gradient written, Adam reads
-    grad, m, v, param and writes m, v, param (10 passes, float32). Batch gather: the gathered
-    rows read from the dataset and the batch written (2 passes, float32).
+    Activations: every MLP's input and each layer's output, kept for the backward pass, counted
+    5 times (forward: written once, read once by the next op; backward: read once; its gradient
+    written once and read once); the encoder runs on ``B x 64`` context points, the decoder's
+    MLPs (mean/scale and termination head) on ``B x 64`` targets, plus 3 obs_dim per target for
+    the loss terms. ``split``: the decoder MLPs' inputs lose the broadcast latent (``latent_dim``
+    columns) and the first layer's latent product is per task. Parameters: read in forward and
+    backward, gradient written, Adam reads grad, m, v, param and writes m, v, param (10 passes,
+    float32). Batch gather: the gathered rows read from the dataset and the batch written
+    (2 passes, float32). FLOPs: 2 per multiply-add, forward + backward = 3 x forward.
     """
     nc, nt = batch_tasks * N_CONTEXT, batch_tasks * N_TARGET
-    enc_in = 2 * obs_dim + act_dim
-    dec_in = obs_dim + act_dim + (0 if split else cfg.latent_dim)
-    enc_widths = [*cfg.encoder_hidden, cfg.latent_dim]
-    dec_widths = [*cfg.decoder_hidden, decoder_out_dim(obs_dim, act_dim, cfg)]
-    enc_act = nc * (enc_in + sum(enc_widths))
-    dec_act = nt * (dec_in + sum(dec_widths) + 3 * obs_dim)  # + sigma, delta, nll terms
-    act_bytes = 5 * (enc_act + dec_act) * bytes_per_activation
-    params = 0
-    for fan_in, widths in ((enc_in, enc_widths), (obs_dim + act_dim + cfg.latent_dim, dec_widths)):
-        for w in widths:
-            params += fan_in * w + w
-            fan_in = w
+    shapes = net_shapes(obs_dim, act_dim, cfg)
+    act_el, params, fwd = 0, 0, 0
+    for part, n in (("encoder", nc), ("decoder", nt)):
+        for mlp in shapes[part]:
+            fan_in = mlp[0][0] - (cfg.latent_dim if split and part == "decoder" else 0)
+            act_el += n * (fan_in + sum(w for _, w in mlp))
+            for k_in, w in mlp:
+                params += k_in * w + w
+                fwd += 2 * n * k_in * w
+            if split and part == "decoder":
+                fwd -= 2 * (n - batch_tasks) * cfg.latent_dim * mlp[0][1]
+    act_el += nt * 3 * obs_dim
+    act_bytes = 5 * act_el * bytes_per_activation
     param_bytes = 10 * params * 4
     gather_bytes = 2 * (nc + nt) * (2 * obs_dim + act_dim) * 4
     total = act_bytes + param_bytes + gather_bytes
-    fwd = 0
-    for n, fan_in, widths in ((nc, enc_in, enc_widths), (nt, obs_dim + act_dim + cfg.latent_dim, dec_widths)):
-        for w in widths:
-            fwd += 2 * n * fan_in * w
-            fan_in = w
-    flops = 3 * fwd  # forward + backward (two matmuls per layer)
-    return {"activation_elements": enc_act + dec_act, "activation_bytes": act_bytes,
+    flops = 3 * fwd
+    return {"activation_elements": act_el, "activation_bytes": act_bytes,
             "parameters": params, "parameter_bytes": param_bytes, "gather_bytes": gather_bytes,
             "total_bytes": total, "hbm_floor_s_h100": total / H100_HBM_BYTES_PER_S,
             "flops": flops, "flop_floor_s_h100": {k: flops / v for k, v in H100_FLOPS.items()}}
@@ -250,6 +274,7 @@ def time_library(obs_dim, act_dim, batch_tasks, repeats, precision=None):
 
 
 def time_variant(obs_dim, act_dim, batch_tasks, repeats, dtype, split, packed):
+    """Time :func:`variant_step`; records ``|loss - library loss|`` on one shared batch."""
     normalizer, data = synthetic(obs_dim, act_dim)
     cnp = CNP(obs_dim, act_dim, cnp_config(batch_tasks))
     trainer = CNPTrainer(cnp)
@@ -307,6 +332,8 @@ def run(quick: bool = False, out=common.DEFAULT_OUT) -> dict:
                  lambda: time_library(obs_dim, act_dim, b, reps, "float32"), False, 4),
                 ("library, matmul precision bfloat16",
                  lambda: time_library(obs_dim, act_dim, b, reps, "bfloat16"), False, 4),
+                ("written out here, no change (f32)",
+                 lambda: time_variant(obs_dim, act_dim, b, reps, jnp.float32, False, False), False, 4),
                 ("split decoder (f32)",
                  lambda: time_variant(obs_dim, act_dim, b, reps, jnp.float32, True, False), True, 4),
                 ("split decoder + packed gather (f32)",
