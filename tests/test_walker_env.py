@@ -34,8 +34,8 @@ CONVERGED_TOL = {"qpos": 5e-4, "qvel": 1e-2}  # measured max 1.3e-5 and 2.1e-4
 FAST_MEDIAN_TOL = {"qpos": 5e-3, "qvel": 0.5}
 FAST_MAX_TOL = {"qpos": 0.3, "qvel": 25.0}
 
-ENV = WalkerEnv()
-CONVERGED_ENV = WalkerEnv(iterations=100, ls_iterations=50, eulerdamp=True)
+ENV = WalkerEnv(backend="mjx")
+CONVERGED_ENV = WalkerEnv(iterations=100, ls_iterations=50, eulerdamp=True, backend="mjx")
 
 
 def concat(*trees):

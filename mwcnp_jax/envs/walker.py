@@ -51,6 +51,10 @@ on costs only ~5% there (7.66 M). A step whose physics produces a non-finite or 
 (``|qvel| > 1e3``) state is not kept: the state and observation stay those before the step, the
 reward is 0 and ``done`` is True, so no NaN reaches the outputs.
 
+Backend (field ``backend``): ``"mjx"``, ``"mujoco"`` (native MuJoCo's C engine, multi-threaded,
+through a host callback: ``walker_native.py``; same solver fields, same state and outputs) or
+``"auto"`` (default: ``"mujoco"`` when ``jax.default_backend() == "cpu"``, else ``"mjx"``).
+
 ``reward_from_obs`` cannot see ``x``: it uses the trapezoid estimate
 ``(obs[8] + next_obs[8]) / 2`` of the mean forward velocity over the step (exact up to the
 curvature of ``x(t)`` within 16 ms, and up to the +-10 clipping of the observed velocity).
@@ -84,6 +88,7 @@ RESET_NOISE = 5e-3
 QVEL_OBS_CLIP = 10.0
 DIVERGED_QVEL = 1e3
 INVWEIGHT_MODES = ("stale", "recompute")
+BACKENDS = ("mjx", "mujoco", "auto")  # physics backend; "mujoco": walker_native.py
 
 
 @struct.dataclass
@@ -192,10 +197,22 @@ class WalkerEnv(Environment):
     task_seed: int = 0
     num_train_tasks: int = 40
     num_target_tasks: int = 100
+    # Physics backend: "mjx", "mujoco" (native C engine, multi-threaded, via a host callback:
+    # envs/walker_native.py) or "auto" ("mujoco" when jax.default_backend() is "cpu", else "mjx").
+    backend: str = "auto"
 
     def __post_init__(self):
         if self.invweight not in INVWEIGHT_MODES:
             raise ValueError(f"invweight must be one of {INVWEIGHT_MODES}, got {self.invweight!r}")
+        if self.backend not in BACKENDS:
+            raise ValueError(f"backend must be one of {BACKENDS}, got {self.backend!r}")
+
+    @property
+    def resolved_backend(self) -> str:
+        """The physics backend a step uses: ``backend`` with "auto" resolved for this process."""
+        if self.backend != "auto":
+            return self.backend
+        return "mujoco" if jax.default_backend() == "cpu" else "mjx"
 
     @property
     def dt(self) -> float:
@@ -293,7 +310,12 @@ class WalkerEnv(Environment):
 
     def step(self, key, state: WalkerState, action, params: WalkerParams) -> StepResult:
         del key
-        next_state = self.physics(self.task_model(params), state, action)
+        if self.resolved_backend == "mujoco":  # native backend; reset is the same for both
+            from mwcnp_jax.envs.walker_native import native_physics
+
+            next_state = native_physics(self, state, action, params)
+        else:
+            next_state = self.physics(self.task_model(params), state, action)
         finite = jnp.isfinite(next_state.qpos).all() & jnp.isfinite(next_state.qvel).all()
         diverged = ~(finite & (jnp.abs(next_state.qvel) < DIVERGED_QVEL).all())
         next_state = jax.tree_util.tree_map(
