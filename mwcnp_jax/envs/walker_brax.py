@@ -24,6 +24,7 @@ jax >= 0.10, where ``jax.device_put_replicated`` is gone (brax issue #671); see 
 from __future__ import annotations
 
 import contextlib
+import functools
 from typing import Callable, Optional
 
 import jax
@@ -33,6 +34,23 @@ from brax.envs.base import Env, State
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from mwcnp_jax.envs.walker import WalkerEnv, WalkerParams, WalkerState
+
+
+@functools.lru_cache(maxsize=None)
+def _task_table(walker: WalkerEnv) -> WalkerParams:
+    """``walker.task_params`` of the whole task universe as numpy arrays, computed once (one
+    compile instead of one per batch size)."""
+    table = jax.jit(walker.task_params)(jnp.arange(walker.n_tasks, dtype=jnp.int32))
+    return jax.tree_util.tree_map(np.asarray, table)
+
+
+def _task_params(walker: WalkerEnv, task_ids) -> WalkerParams:
+    """``walker.task_params(task_ids)`` for concrete ids, from the cached table when they lie in
+    the universe ``[0, n_tasks)``."""
+    task_ids = np.asarray(task_ids, np.int32).reshape(-1)
+    if task_ids.size and task_ids.min() >= 0 and task_ids.max() < walker.n_tasks:
+        return jax.tree_util.tree_map(lambda x: jnp.asarray(x[task_ids]), _task_table(walker))
+    return walker.task_params(jnp.asarray(task_ids))
 
 
 def nominal_params() -> WalkerParams:
@@ -73,13 +91,14 @@ class BraxWalker(Env):
         # happens inside ``jax.pmap`` (brax's trainers pmap ``reset`` first), a few scalar
         # leaves (``opt.timestep``, ``opt.tolerance``, ``stat.meanmass``, ...) keep the pmap's
         # manual abstract mesh in their aval, and a later plain ``jit`` that mixes them with
-        # mesh-sharded arrays fails with "Mesh for all inputs should be equal".
+        # arrays sharded over a differently named mesh fails with "Mesh for all inputs should
+        # be equal" (seen in PPO's evaluator before the shim used brax's axis name).
         self.walker.nominal()
         if task_id is None:
             self.sys = nominal_params()
         else:
             self.sys = jax.tree_util.tree_map(
-                lambda x: x[0], self.walker.task_params(jnp.asarray([task_id]))
+                lambda x: x[0], _task_params(self.walker, [task_id])
             )
 
     def reset(self, rng: jax.Array) -> State:
@@ -156,38 +175,55 @@ def walker_randomization_fn(
     def randomize(sys, rng: Optional[jax.Array] = None):
         del sys
         batch = base_ids.size if rng is None else int(rng.shape[0])
-        params = walker.task_params(jnp.asarray(tiled_task_ids(base_ids, batch)))
+        params = _task_params(walker, tiled_task_ids(base_ids, batch))
         in_axes = jax.tree_util.tree_map(lambda _: 0, params)
         return params, in_axes
 
     return randomize
 
 
-def _device_put_replicated(x, devices):
-    """The removed ``jax.device_put_replicated``: stack ``len(devices)`` copies of every leaf on
-    a new leading axis sharded one copy per device (what ``jax.pmap`` consumes)."""
+BRAX_PMAP_AXIS_NAME = "i"  # ``_PMAP_AXIS_NAME`` of brax 0.14's ppo, sac and apg trainers
+
+
+def device_put_replicated(x, devices, axis_name: str = BRAX_PMAP_AXIS_NAME):
+    """The removed ``jax.device_put_replicated`` through ``jax.device_put``: every leaf stacked
+    ``len(devices)`` times on a new leading axis, sharded one copy per device.
+
+    The sharding is a ``NamedSharding`` over a 1-d mesh of ``devices`` whose axis is named
+    ``axis_name``. The name matters under jax >= 0.8, where ``jax.pmap`` is built on
+    ``shard_map``: a pmap's outputs carry a mesh named after its ``axis_name``, and a jitted
+    program may not mix arrays of meshes with different names. brax's PPO feeds its evaluator
+    first with parameters from this function and later with parameters out of its pmapped
+    training epoch, together with the evaluator's state from the first call; with any other axis
+    name the second evaluation fails with "mesh should be the same across the entire program".
+    """
     devices = list(devices)
-    sharding = NamedSharding(Mesh(np.array(devices), ("devices",)), PartitionSpec("devices"))
+    if not devices:
+        raise ValueError("devices must be a non-empty sequence")
+    sharding = NamedSharding(Mesh(np.array(devices), (axis_name,)), PartitionSpec(axis_name))
     return jax.tree_util.tree_map(
         lambda leaf: jax.device_put(jnp.stack([jnp.asarray(leaf)] * len(devices)), sharding), x
     )
 
 
 @contextlib.contextmanager
-def compat_device_put_replicated():
+def compat_device_put_replicated(axis_name: str = BRAX_PMAP_AXIS_NAME):
     """Provide ``jax.device_put_replicated`` only while the ``with`` block runs.
 
     brax 0.14's trainers (``ppo``, ``sac``, ``apg``, ``brax.training.pmap``) call
     ``jax.device_put_replicated``, which jax 0.10 removed (brax issue #671). Inside the block the
-    name is bound on the ``jax`` module to ``_device_put_replicated`` (``jax.device_put`` with a
-    ``NamedSharding`` over the devices); on exit the binding is removed again, so code outside
-    sees jax unchanged. If jax still provides the function, nothing is touched. Not thread-safe:
-    the binding is process-wide while the block runs.
+    name is bound on the ``jax`` module to ``device_put_replicated`` above (``axis_name`` must be
+    the trainer's pmap axis name, ``"i"`` in brax 0.14); on exit the binding is removed again,
+    so code outside sees jax unchanged. If jax itself provides the function, nothing is touched.
+    Not thread-safe: the binding is process-wide while the block runs.
+
+        with compat_device_put_replicated():
+            make_policy, params, metrics = ppo.train(BraxWalker(), ...)
     """
     if "device_put_replicated" in vars(jax):
         yield
         return
-    jax.device_put_replicated = _device_put_replicated
+    jax.device_put_replicated = functools.partial(device_put_replicated, axis_name=axis_name)
     try:
         yield
     finally:
@@ -199,6 +235,7 @@ __all__ = [
     "WalkerParams",
     "WalkerState",
     "compat_device_put_replicated",
+    "device_put_replicated",
     "nominal_params",
     "tiled_task_ids",
     "walker_randomization_fn",
