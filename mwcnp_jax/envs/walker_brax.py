@@ -92,7 +92,7 @@ class BraxWalker(Env):
         # leaves (``opt.timestep``, ``opt.tolerance``, ``stat.meanmass``, ...) keep the pmap's
         # manual abstract mesh in their aval, and a later plain ``jit`` that mixes them with
         # arrays sharded over a differently named mesh fails with "Mesh for all inputs should
-        # be equal" (seen in PPO's evaluator before the shim used brax's axis name).
+        # be equal" (e.g. PPO's evaluator when the replication shim's mesh axis is not "i").
         self.walker.nominal()
         if task_id is None:
             self.sys = nominal_params()
