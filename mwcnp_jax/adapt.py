@@ -10,6 +10,9 @@ with the same evaluation noise:
   inner step uses the real rollout plus the imagined ones.
 * ``ORACLE``: one inner step from ``n_adaptation_rollouts`` full real rollouts (the first one is
   the real rollout above).
+* ``OFFSET``: ``theta + e``, the inner step without its data-dependent gradient term (a
+  diagnostic: how much of the adaptation the learned offset does alone; ``theta`` when the
+  variant has no offset).
 """
 
 from __future__ import annotations
@@ -25,7 +28,7 @@ from mwcnp_jax.envs.base import Environment, PyTree
 from mwcnp_jax.norml import MetaParams, NormlConfig, inner_update, make_networks
 from mwcnp_jax.rollout import Transition, episode_return, imagined_rollout, real_rollout
 
-METHODS = ("PRE", "NORML-1", "MWCNP", "ORACLE")
+METHODS = ("PRE", "NORML-1", "MWCNP", "ORACLE", "OFFSET")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -111,8 +114,11 @@ def adapted_policies(
 
     batches = _stack([_pad_rollouts(one_real, n), mixed, real])  # NORML-1, MWCNP, ORACLE
     adapted = jax.vmap(lambda b: inner_update(nets, norml_cfg, meta_params, b, env.horizon))(batches)
-    pre = jax.tree_util.tree_map(lambda x: x[None], meta_params.policy)
-    policies = jax.tree_util.tree_map(lambda a, b: jnp.concatenate([a, b]), pre, adapted)
+    offset = meta_params.offset if norml_cfg.use_offset and norml_cfg.variant != "dr" else None
+    offset_only = meta_params.policy if offset is None else jax.tree_util.tree_map(
+        jnp.add, meta_params.policy, offset)
+    policies = _stack([meta_params.policy])
+    policies = jax.tree_util.tree_map(lambda *xs: jnp.concatenate(xs), policies, adapted, _stack([offset_only]))
     keep = jax.tree_util.tree_map(lambda x: x[: eval_cfg.n_kept_imagined], imagined)
     return policies, jax.tree_util.tree_map(lambda x: x[0], one_real), keep
 

@@ -17,7 +17,7 @@ import numpy as np
 from mwcnp_jax.adapt import METHODS
 from mwcnp_jax.io import atomic_write_bytes
 
-TABLE_METHODS = ("MWCNP", "NORML-1", "ORACLE", "PRE")
+TABLE_METHODS = ("MWCNP", "NORML-1", "ORACLE", "PRE", "OFFSET")
 
 
 def metric_values(returns: np.ndarray, metric: str) -> np.ndarray:
@@ -181,7 +181,7 @@ def violins(env, spec, evaluations, record, folder: Path) -> None:
     plt = _pyplot()
     for setting in spec.settings:
         rows = _rows(record, setting.name)
-        methods = [m for m in ("NORML-1", "MWCNP", "ORACLE", "PRE") if m in rows]
+        methods = [m for m in ("NORML-1", "MWCNP", "ORACLE", "PRE", "OFFSET") if m in rows]
         fig, ax = plt.subplots(figsize=(6, 4))
         ax.violinplot([rows[m]["per_task"] for m in methods], showmedians=True)
         ax.set_xticks(np.arange(1, len(methods) + 1), methods)
