@@ -58,6 +58,7 @@ import copy
 import functools
 import os
 import threading
+import time
 
 import jax
 import jax.numpy as jnp
@@ -107,6 +108,7 @@ class NativeWalker:
         self._lock = threading.Lock()  # the datas and the cache are shared by concurrent calls
         self.models_built = 0  # counters, for tests and benchmarks
         self.calls = 0
+        self.host_seconds = 0.0  # time inside step_batch
         atexit.register(self.close)
 
     def close(self) -> None:
@@ -156,6 +158,7 @@ class NativeWalker:
 
         -> ``(qpos, qvel, qacc_warmstart)`` float32 of the input shapes.
         """
+        start = time.perf_counter()
         qpos = np.asarray(qpos)
         batch_shape = qpos.shape[:-1]
         n = int(np.prod(batch_shape, dtype=np.int64))
@@ -198,7 +201,9 @@ class NativeWalker:
         reset = np.abs(last[:, 0] - nstep * self.timestep) > 0.5 * self.timestep
         new_qvel[reset] = np.nan
         out = (last[:, 1 : 1 + walker_lib.NQ], new_qvel, new_warmstart)
-        return tuple(x.reshape(batch_shape + (-1,)).astype(np.float32) for x in out)
+        out = tuple(x.reshape(batch_shape + (-1,)).astype(np.float32) for x in out)
+        self.host_seconds += time.perf_counter() - start
+        return out
 
 
 @functools.lru_cache(maxsize=None)
