@@ -55,6 +55,7 @@ class TaskEvaluation(NamedTuple):
     real: Transition  # [T] the real rollout the adaptation saw (mask cut to the context)
     imagined: Transition  # [n_kept_imagined, T]
     evaluated: dict  # method -> Transition [T], the first evaluation rollout
+    episode_length: dict  # "real" / "imagined" -> [] mean length under the meta-policy
 
 
 def first_transitions(rollout: Transition, n: int | None) -> Transition:
@@ -92,7 +93,7 @@ def adapted_policies(
     eval_cfg: EvalConfig,
     n_context_transitions: int | None = None,
 ):
-    """Adapt to one task by every method -> ``(policies [methods], real [T], imagined)``.
+    """Adapt to one task by every method -> ``(policies [methods], real [T], imagined, lengths)``.
 
     ``policies`` is the policy params of :data:`METHODS`, stacked on a leading axis. The three
     adaptation batches are padded to one size so a single inner step is traced for all.
@@ -120,7 +121,8 @@ def adapted_policies(
     policies = _stack([meta_params.policy])
     policies = jax.tree_util.tree_map(lambda *xs: jnp.concatenate(xs), policies, adapted, _stack([offset_only]))
     keep = jax.tree_util.tree_map(lambda x: x[: eval_cfg.n_kept_imagined], imagined)
-    return policies, jax.tree_util.tree_map(lambda x: x[0], one_real), keep
+    lengths = {"real": jnp.mean(jnp.sum(real.mask, -1)), "imagined": jnp.mean(jnp.sum(imagined.mask, -1))}
+    return policies, jax.tree_util.tree_map(lambda x: x[0], one_real), keep, lengths
 
 
 def evaluate_task(
@@ -136,7 +138,7 @@ def evaluate_task(
 ) -> TaskEvaluation:
     """Adapt by every method and score each with the same evaluation keys (one task, one seed)."""
     adapt_key, eval_key = jax.random.split(key)
-    policies, real, imagined = adapted_policies(
+    policies, real, imagined, lengths = adapted_policies(
         env, norml_cfg, cnp, meta_params, cnp_model, task_params, adapt_key, eval_cfg,
         n_context_transitions,
     )
@@ -150,7 +152,7 @@ def evaluate_task(
     returns, evaluated = jax.vmap(score)(policies)
     returns = {method: returns[i] for i, method in enumerate(METHODS)}
     evaluated = {m: jax.tree_util.tree_map(lambda x: x[i], evaluated) for i, m in enumerate(METHODS)}
-    return TaskEvaluation(returns, real, imagined, evaluated)
+    return TaskEvaluation(returns, real, imagined, evaluated, lengths)
 
 
 def evaluate_tasks(

@@ -45,9 +45,17 @@ def results_record(env, spec, evaluations: dict, stage_seconds: dict, cnp_histor
                 "per_task": [float(v) for v in per_task],
                 "frac_worse_than_pre": None if method == "PRE" else float(np.mean(returns < pre)),
             })
+    lengths = {
+        setting.name: {
+            kind: [float(v) for v in np.asarray(evaluations[setting.name].episode_length[kind]).mean(1)]
+            for kind in ("real", "imagined")
+        }
+        for setting in spec.settings
+    }
     return {
         "env": env.name,
         "metric": spec.metric,
+        "episode_length_per_task": lengths,
         "target_task_ids": [int(i) for i in env.target_task_ids],
         "rows": rows,
         "paper": spec.paper,
@@ -74,6 +82,11 @@ def markdown_table(record: dict, spec) -> str:
             f"| {row['setting']} | {row['method']} | {row['mean']:.2f} +- {row['std']:.2f} "
             f"({row['median']:.2f}) | {paper_text} | {worse} | {row['n_tasks']} x {row['n_seeds']} |"
         )
+    for setting, lengths in record.get("episode_length_per_task", {}).items():
+        real, imagined = np.asarray(lengths["real"]), np.asarray(lengths["imagined"])
+        lines += ["", f"Episode length under the meta-policy ({setting}): real {real.mean():.1f}, "
+                      f"hallucinated {imagined.mean():.1f} (mean over target tasks; "
+                      f"per-task mean absolute gap {np.abs(real - imagined).mean():.1f})"]
     if "stage_seconds" in record:
         lines += ["", "Wall time per stage (s): " + ", ".join(
             f"{k} {v:.1f}" for k, v in record["stage_seconds"].items())]
