@@ -45,9 +45,23 @@ Divergence. When native MuJoCo meets a NaN/Inf/huge (>1e10) value it resets the 
 ``frame_skip * timestep``. Such an environment is returned with a NaN velocity, so the env's own
 guard (the same JAX code as for MJX) holds the previous state, gives reward 0 and ``done``.
 
+Agreement (tests/test_walker_native.py, 8 tasks: 4 sampled and 4 corners, 20 env steps of random
+actions): bit-identical ``qpos``/``qvel`` to a direct ``mujoco.mj_step`` loop on a model built by
+attribute writes when that loop rounds the state to float32 between env steps (warm start within
+1e-6 relative); against the MJX backend with native's converged solver within 5e-4 (qpos) and
+1e-2 (qvel) over the 20 steps, and with the fast default solver, one step from each native state,
+median 2e-7 / 1e-5 and worst (an unconverged impact) 1e-2 / 0.8.
+
 Not differentiable: ``jax.grad`` through a native step raises (the pipeline never differentiates
-through the environment; use ``backend="mjx"`` for physics gradients). Throughput against MJX and
-bare ``mujoco.rollout``: ``benchmarks/walker_native.py``.
+through the environment; use ``backend="mjx"`` for physics gradients).
+
+Throughput (``benchmarks/walker_native.py``; 2-core AMD EPYC shared with other jobs, fast
+solver, 1000 tasks): 333 K physics steps/s, 3.96x the MJX backend (84 K) and 0.77x one bare
+``mujoco.rollout`` call over the whole horizon (432 K) in the same run; 0.96x bare
+``mujoco.rollout`` called once per env step (347 K). So the callback and the env's JAX code cost
+~4%, and the rest of the gap to bare MuJoCo is stepping in ``frame_skip`` chunks (every env step
+revisits all task models, missing cache on their data, and joins the threads), which an env
+API that returns observations every step has to pay.
 """
 
 from __future__ import annotations
