@@ -93,7 +93,7 @@ def make_rollout(env: WalkerEnv, steps: int):
 
 
 def time_mjx(setting: str, n_tasks: int, steps: int, repeats: int) -> dict:
-    env = WalkerEnv(**SETTINGS[setting])
+    env = WalkerEnv(backend="mjx", **SETTINGS[setting])
     params = jax.jit(env.task_params)(jnp.arange(n_tasks))
     keys = jax.random.split(jax.random.PRNGKey(0), n_tasks)
     run = make_rollout(env, steps)
@@ -124,7 +124,7 @@ def time_mjx(setting: str, n_tasks: int, steps: int, repeats: int) -> dict:
 
 
 def time_native(n_tasks: int, steps: int, repeats: int, setting: str) -> dict:
-    env = WalkerEnv(**SETTINGS[setting]) if setting != "native_default" else WalkerEnv()
+    env = WalkerEnv(backend="mjx", **SETTINGS[setting]) if setting != "native_default" else WalkerEnv(backend="mjx")
     params = jax.tree_util.tree_map(np.asarray, env.task_params(jnp.arange(n_tasks)))
     if setting == "native_default":
         nominal = load_mj_model(env.timestep, iterations=100, ls_iterations=50, eulerdamp=True)
