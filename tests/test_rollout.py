@@ -20,7 +20,10 @@ def test_imagined_rollout_with_true_dynamics_reproduces_real_rollout(point_env, 
     _, run_key = jax.random.split(key)
     imagined = imagined_rollout(point_env, true_model, act, run_key, real.obs[0])
     for name, got, want in zip(real._fields, imagined, real):
-        np.testing.assert_array_equal(got, want, err_msg=name)
+        if name == "reward":  # the imagined path recomputes it from the observation: rounding only
+            np.testing.assert_allclose(got, want, rtol=1e-6, err_msg=name)
+        else:
+            np.testing.assert_array_equal(got, want, err_msg=name)
 
 
 def test_termination_masks_later_steps_and_freezes_state():
