@@ -28,6 +28,8 @@ class RunOptions:
     out: Path = Path("runs/experiment")
     """Output folder (resumed if it holds a partial run of the same config)."""
     seed: int = 0
+    seeds: int = 1
+    """Independent seeds trained together (vmapped): seed, seed + 1, ..."""
     overwrite: bool = False
     """Replace a finished run in --out."""
     meta_chunk_iterations: int = 100
@@ -36,6 +38,8 @@ class RunOptions:
     """JAX PRNG for the run: rbg compiles several times faster than threefry on a CPU."""
 
     def __post_init__(self):
+        if self.seeds <= 0:
+            raise ValueError(f"seeds must be positive, got {self.seeds}")
         if self.meta_chunk_iterations <= 0:
             raise ValueError(f"meta_chunk_iterations must be positive, got {self.meta_chunk_iterations}")
 

@@ -27,6 +27,7 @@ from mwcnp_jax.cnp import CNP, CNPModel, ContextBatch
 from mwcnp_jax.envs.base import Environment, PyTree
 from mwcnp_jax.norml import MetaParams, NormlConfig, inner_update, make_networks
 from mwcnp_jax.rollout import Transition, episode_return, imagined_rollout, real_rollout
+from mwcnp_jax.sharding import Mesh, constrain
 
 METHODS = ("PRE", "NORML-1", "MWCNP", "ORACLE", "OFFSET")
 
@@ -165,12 +166,15 @@ def evaluate_tasks(
     key: jax.Array,
     eval_cfg: EvalConfig,
     n_context_transitions: int | None = None,
+    mesh: Mesh | None = None,
 ) -> TaskEvaluation:
     """:func:`evaluate_task` over ``task_params [tasks]`` and ``eval_cfg.n_seeds`` seeds.
 
     Seed ``j`` of task ``i`` uses ``fold_in(fold_in(key, i), j)``. Leaves ``[tasks, seeds, ...]``.
+    With a ``mesh`` the task axis is sharded over its devices.
     """
     n_tasks = jax.tree_util.tree_leaves(task_params)[0].shape[0]
+    task_params = constrain(task_params, mesh)
 
     def one(task_index, seed, params):
         k = jax.random.fold_in(jax.random.fold_in(key, task_index), seed)
@@ -179,4 +183,4 @@ def evaluate_tasks(
 
     seeds = jnp.arange(eval_cfg.n_seeds)
     per_seed = lambda i, params: jax.vmap(lambda s: one(i, s, params))(seeds)
-    return jax.vmap(per_seed)(jnp.arange(n_tasks), task_params)
+    return constrain(jax.vmap(per_seed)(jnp.arange(n_tasks), task_params), mesh)

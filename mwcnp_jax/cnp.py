@@ -26,6 +26,7 @@ import optax
 from flax import struct
 
 from mwcnp_jax.networks import CNPDecoder, CNPEncoder, gaussian_log_prob
+from mwcnp_jax.sharding import Mesh, constrain
 
 
 @dataclasses.dataclass(frozen=True)
@@ -260,9 +261,13 @@ def make_cnp_optimizer(cfg: CNPConfig) -> optax.GradientTransformation:
 
 @dataclasses.dataclass(frozen=True)
 class CNPTrainer:
-    """Pure CNP training: ``init``, ``step`` and ``run`` (a ``lax.scan`` of steps); not jitted."""
+    """Pure CNP training: ``init``, ``step`` and ``run`` (a ``lax.scan`` of steps); not jitted.
+
+    With a ``mesh`` each batch's task axis is sharded over its devices (data parallel).
+    """
 
     cnp: CNP
+    mesh: Mesh | None = None
 
     def init(self, key: jax.Array, normalizer: Normalizer) -> CNPTrainState:
         model = self.cnp.init(key, normalizer)
@@ -270,7 +275,7 @@ class CNPTrainer:
                              jnp.zeros((), jnp.int32))
 
     def step(self, state: CNPTrainState, key: jax.Array, data: DeviceDataset):
-        batch = sample_batch(key, data, self.cnp.cfg)
+        batch = constrain(sample_batch(key, data, self.cnp.cfg), self.mesh)
         loss_of_net = lambda net: self.cnp.loss(state.model.replace(net=net), batch)
         loss, grads = jax.value_and_grad(loss_of_net)(state.model.net)
         finite = jnp.isfinite(loss) & jnp.all(

@@ -27,6 +27,7 @@ from flax import struct
 from mwcnp_jax.envs.base import Environment
 from mwcnp_jax.networks import GaussianPolicy, PseudoAdvantage, gaussian_log_prob
 from mwcnp_jax.rollout import Transition, batched_real_rollouts, episode_return
+from mwcnp_jax.sharding import Mesh, constrain
 
 VARIANTS = ("norml", "maml", "dr")
 
@@ -311,10 +312,14 @@ class MetaTrainer:
     rollouts, adaptation, outer rollouts, second-order outer gradient, Adam step);
     ``run(state, key, n_steps) -> (state, metrics [n], TaskBatchLog [n, ...])``: a ``lax.scan``
     over ``step``. None of them is jitted: wrap the one you call in ``jax.jit``.
+
+    With a ``mesh`` (:func:`mwcnp_jax.sharding.batch_mesh`) the task axis of every rollout batch
+    is sharded over its devices.
     """
 
     env: Environment
     cfg: NormlConfig
+    mesh: Mesh | None = None
 
     @property
     def nets(self) -> Networks:
@@ -335,15 +340,18 @@ class MetaTrainer:
         env, cfg, nets = self.env, self.cfg, self.nets
         task_key, inner_key, outer_key = jax.random.split(key, 3)
         task_ids = self.sample_task_ids(task_key)
-        task_params = env.task_params(task_ids)
+        task_params = constrain(env.task_params(task_ids), self.mesh)
         params = state.params
         n = cfg.rollouts_per_task
 
         inner_batch = batched_real_rollouts(env, task_params, nets.act_fn, params.policy, inner_key, n)
+        inner_batch = constrain(inner_batch, self.mesh)
         adapted = jax.vmap(lambda b: inner_update(nets, cfg, params, b, env.horizon))(inner_batch)
         outer_batch = batched_real_rollouts(
-            env, task_params, nets.act_fn, adapted, outer_key, n, policy_per_task=True
+            env, task_params, nets.act_fn, constrain(adapted, self.mesh), outer_key, n,
+            policy_per_task=True,
         )
+        outer_batch = constrain(outer_batch, self.mesh)
         loss, grads = jax.value_and_grad(
             lambda p: outer_loss(nets, cfg, p, inner_batch, outer_batch, env.horizon)
         )(params)

@@ -36,6 +36,7 @@ from mwcnp_jax.envs.base import Environment
 from mwcnp_jax.io import atomic_write_json, atomic_write_text, read_json
 from mwcnp_jax import report
 from mwcnp_jax.norml import MetaTrainer, NormlConfig
+from mwcnp_jax.sharding import batch_mesh
 
 log = logging.getLogger("mwcnp_jax")
 
@@ -155,16 +156,46 @@ def _chunk_summary(metrics: dict, chunk: int) -> dict:
     return row
 
 
-def meta_train_stage(env: Environment, norml_cfg: NormlConfig, out: Path, seed: int,
-                     chunk_iterations: int):
-    """Meta-train with NoRML, logging every task batch to ``out/dataset`` -> meta params."""
-    if norml_cfg.n_iterations % chunk_iterations:
-        raise ValueError(f"norml.n_iterations={norml_cfg.n_iterations} is not a multiple of "
-                         f"meta_chunk_iterations={chunk_iterations}")
-    trainer = MetaTrainer(env, norml_cfg)
-    root_key = jax.random.fold_in(jax.random.PRNGKey(seed), 0)
+def seed_map(fn, n_seeds: int, in_axes=0):
+    """``jax.vmap(fn, in_axes)`` over a leading seed axis; for one seed, index and re-stack
+    instead, so a single-seed run computes exactly what the unbatched functions compute."""
+    if n_seeds > 1:
+        return jax.vmap(fn, in_axes=in_axes)
+
+    def single(*args):
+        axes = in_axes if isinstance(in_axes, (tuple, list)) else (in_axes,) * len(args)
+        first = lambda x: jax.tree_util.tree_map(lambda leaf: leaf[0], x)
+        out = fn(*(first(a) if axis == 0 else a for a, axis in zip(args, axes)))
+        return jax.tree_util.tree_map(lambda leaf: leaf[None], out)
+
+    return single
+
+
+def seed_keys(seeds: tuple[int, ...], stage: int) -> jax.Array:
+    """``[seeds]`` root keys of one stage: ``fold_in(PRNGKey(seed), stage)``."""
+    return jnp.stack([jax.random.fold_in(jax.random.PRNGKey(s), stage) for s in seeds])
+
+
+def fold_all(keys: jax.Array, data: int) -> jax.Array:
+    return jax.vmap(lambda k: jax.random.fold_in(k, data))(keys)
+
+
+def dataset_dir(out: Path, seeds: tuple[int, ...], index: int) -> Path:
+    """``out/dataset`` for a single-seed run, ``out/dataset/seed_<seed>`` for each of several."""
+    return out / "dataset" if len(seeds) == 1 else out / "dataset" / f"seed_{seeds[index]}"
+
+
+def meta_train_stage(env: Environment, norml_cfg: NormlConfig, out: Path, seeds: tuple[int, ...],
+                     chunk_iterations: int, mesh=None):
+    """Meta-train one NoRML agent per seed, logging every task batch to its dataset.
+
+    -> meta params with a leading ``[seeds]`` axis.
+    """
+    n_seeds = len(seeds)
+    trainer = MetaTrainer(env, norml_cfg, mesh)
+    root_keys = seed_keys(seeds, 0)
     n_chunks = norml_cfg.n_iterations // chunk_iterations
-    state = trainer.init(jax.random.fold_in(root_key, 0))
+    state = seed_map(trainer.init, n_seeds)(fold_all(root_keys, 0))
     ckpt_path = out / "checkpoints" / "meta.ckpt"
     history: list[dict] = []
     done_chunks = 0
@@ -172,57 +203,72 @@ def meta_train_stage(env: Environment, norml_cfg: NormlConfig, out: Path, seed: 
         state, meta = load_checkpoint(ckpt_path, state)
         done_chunks, history = meta["chunks_done"], meta["history"]
         log.info("meta-train: resuming after chunk %d of %d", done_chunks, n_chunks)
-    writer = DatasetWriter(
-        out / "dataset", env_name=env.name, obs_dim=env.obs_dim, act_dim=env.act_dim,
-        horizon=env.horizon, rollouts_per_batch=2 * norml_cfg.logged_rollouts_per_phase, seed=seed,
-    )
-    if done_chunks == n_chunks and writer.meta.get("complete"):
+    writers = [
+        DatasetWriter(dataset_dir(out, seeds, i), env_name=env.name, obs_dim=env.obs_dim,
+                      act_dim=env.act_dim, horizon=env.horizon,
+                      rollouts_per_batch=2 * norml_cfg.logged_rollouts_per_phase, seed=seed)
+        for i, seed in enumerate(seeds)
+    ]
+    if done_chunks == n_chunks and all(w.meta.get("complete") for w in writers):
         return state.params
-    writer.truncate(done_chunks)
-    run_chunk = jax.jit(trainer.run, static_argnums=2)
+    for writer in writers:
+        writer.truncate(done_chunks)
+    run_chunk = jax.jit(seed_map(lambda s, k: trainer.run(s, k, chunk_iterations), n_seeds))
     bar = tqdm(total=norml_cfg.n_iterations, initial=done_chunks * chunk_iterations,
                desc="meta-train", unit="it", dynamic_ncols=True)
     for chunk in range(done_chunks, n_chunks):
-        n_steps = chunk_iterations
-        state, metrics, batch_log = run_chunk(state, jax.random.fold_in(root_key, chunk + 1), n_steps)
+        state, metrics, batch_log = run_chunk(state, fold_all(root_keys, chunk + 1))
         _check_skipped("meta-train", metrics, chunk)
-        batch_log = jax.device_get(batch_log)
-        flat = lambda x: x.reshape(-1, *x.shape[2:])
-        task_ids = flat(batch_log.task_id)
-        descriptors = np.asarray(env.describe_tasks(env.task_params(jnp.asarray(task_ids))), np.float32)
-        iterations = np.repeat(np.arange(chunk * chunk_iterations, chunk * chunk_iterations + n_steps),
-                               batch_log.task_id.shape[1]).astype(np.int32)
-        writer.append(obs=flat(batch_log.obs), action=flat(batch_log.action),
-                      next_obs=flat(batch_log.next_obs), mask=flat(batch_log.mask),
-                      done=flat(batch_log.done),
-                      task_id=task_ids.astype(np.int32), iteration=iterations,
-                      task_descriptor=descriptors)
+        batch_log = jax.device_get(batch_log)  # leaves [seeds, iterations, tasks, ...]
+        first = chunk * chunk_iterations
+        for i, writer in enumerate(writers):
+            _append_log(writer, env, jax.tree_util.tree_map(lambda x: x[i], batch_log), first)
         history.append(_chunk_summary(metrics, chunk))
         save_checkpoint(ckpt_path, state, {"chunks_done": chunk + 1, "history": history})
         _write_jsonl(out / "logs" / "meta_train.jsonl", history)
         log.info("meta-train chunk %d: %s", chunk, history[-1])
-        bar.update(n_steps)
+        bar.update(chunk_iterations)
         bar.set_postfix(post=f"{history[-1]['post_update_return']:.2f}")
     bar.close()
-    writer.finish()
+    for writer in writers:
+        writer.finish()
     return state.params
 
 
-def cnp_stage(env: Environment, cnp_cfg: CNPConfig, out: Path, seed: int):
-    """Train the CNP offline from ``out/dataset`` -> the CNP model."""
-    if cnp_cfg.n_steps % cnp_cfg.steps_per_chunk:
-        raise ValueError(f"cnp.n_steps={cnp_cfg.n_steps} is not a multiple of "
-                         f"cnp.steps_per_chunk={cnp_cfg.steps_per_chunk}")
-    dataset = load_dataset(out / "dataset", env_name=env.name, obs_dim=env.obs_dim, act_dim=env.act_dim)
+def _append_log(writer: DatasetWriter, env: Environment, batch_log, first_iteration: int) -> None:
+    """One chunk's TaskBatchLog ``[iterations, tasks, ...]`` -> one dataset shard."""
+    n_iterations, n_tasks = batch_log.task_id.shape
+    flat = lambda x: x.reshape(-1, *x.shape[2:])
+    task_ids = flat(batch_log.task_id).astype(np.int32)
+    descriptors = np.asarray(env.describe_tasks(env.task_params(jnp.asarray(task_ids))), np.float32)
+    iterations = np.repeat(np.arange(first_iteration, first_iteration + n_iterations), n_tasks)
+    writer.append(obs=flat(batch_log.obs), action=flat(batch_log.action),
+                  next_obs=flat(batch_log.next_obs), mask=flat(batch_log.mask),
+                  done=flat(batch_log.done), task_id=task_ids,
+                  iteration=iterations.astype(np.int32), task_descriptor=descriptors)
+
+
+def _stack(trees: list):
+    return jax.tree_util.tree_map(lambda *xs: jnp.stack(xs), *trees)
+
+
+def _load_cnp_data(env: Environment, cnp_cfg: CNPConfig, root: Path):
+    """A dataset folder -> (normaliser, training DeviceDataset, validation DeviceDataset)."""
+    dataset = load_dataset(root, env_name=env.name, obs_dim=env.obs_dim, act_dim=env.act_dim)
     train_set, val_set = dataset.split(cnp_cfg.validation_fraction)
     normalizer = fit_normalizer(train_set.obs, train_set.action, train_set.next_obs, train_set.mask)
-    train_data = to_device_dataset(train_set.obs, train_set.action, train_set.next_obs,
-                                   train_set.mask, train_set.done)
-    val_data = to_device_dataset(val_set.obs, val_set.action, val_set.next_obs, val_set.mask,
-                                 val_set.done)
-    trainer = CNPTrainer(CNP(env.obs_dim, env.act_dim, cnp_cfg))
-    root_key = jax.random.fold_in(jax.random.PRNGKey(seed), 1)
-    state = trainer.init(jax.random.fold_in(root_key, 0), normalizer)
+    device = lambda d: to_device_dataset(d.obs, d.action, d.next_obs, d.mask, d.done)
+    return normalizer, device(train_set), device(val_set)
+
+
+def cnp_stage(env: Environment, cnp_cfg: CNPConfig, out: Path, seeds: tuple[int, ...], mesh=None):
+    """Train one CNP per seed offline from that seed's dataset -> CNP models ``[seeds]``."""
+    n_seeds = len(seeds)
+    normalizers, train_data, val_data = map(_stack, zip(*(
+        _load_cnp_data(env, cnp_cfg, dataset_dir(out, seeds, i)) for i in range(n_seeds))))
+    trainer = CNPTrainer(CNP(env.obs_dim, env.act_dim, cnp_cfg), mesh)
+    root_keys = seed_keys(seeds, 1)
+    state = seed_map(trainer.init, n_seeds)(fold_all(root_keys, 0), normalizers)
     ckpt_path = out / "checkpoints" / "cnp.ckpt"
     n_chunks = cnp_cfg.n_steps // cnp_cfg.steps_per_chunk
     done_chunks, history = 0, []
@@ -230,46 +276,49 @@ def cnp_stage(env: Environment, cnp_cfg: CNPConfig, out: Path, seed: int):
         state, meta = load_checkpoint(ckpt_path, state)
         done_chunks, history = meta["chunks_done"], meta["history"]
         log.info("cnp: resuming after chunk %d of %d", done_chunks, n_chunks)
-    run_chunk = jax.jit(trainer.run, static_argnums=3)
-    validate = jax.jit(trainer.validation_losses)
+    run_chunk = jax.jit(seed_map(lambda s, k, d: trainer.run(s, k, d, cnp_cfg.steps_per_chunk), n_seeds))
+    validate = jax.jit(seed_map(trainer.validation_losses, n_seeds))
+    val_keys = fold_all(root_keys, 10**6)
 
     def validation_row(model) -> dict:
-        nll, bce = validate(model, jax.random.fold_in(root_key, 10**6), val_data)
-        return {"validation_nll": float(nll), "validation_termination_bce": float(bce)}
+        nll, bce = jax.device_get(validate(model, val_keys, val_data))
+        return {"validation_nll": float(np.mean(nll)), "validation_termination_bce": float(np.mean(bce))}
 
     if not history:
         history.append({"step": 0, **validation_row(state.model)})
     bar = tqdm(total=cnp_cfg.n_steps, initial=done_chunks * cnp_cfg.steps_per_chunk,
                desc="cnp", unit="step", dynamic_ncols=True)
     for chunk in range(done_chunks, n_chunks):
-        n_steps = cnp_cfg.steps_per_chunk
-        state, metrics = run_chunk(state, jax.random.fold_in(root_key, chunk + 1), train_data, n_steps)
+        state, metrics = run_chunk(state, fold_all(root_keys, chunk + 1), train_data)
         _check_skipped("cnp", metrics, chunk)
         row = _chunk_summary(metrics, chunk)
-        row.update(step=int(state.step), **validation_row(state.model))
+        row.update(step=int(np.max(state.step)), **validation_row(state.model))
         history.append(row)
         save_checkpoint(ckpt_path, state, {"chunks_done": chunk + 1, "history": history})
         _write_jsonl(out / "logs" / "cnp.jsonl", history)
         log.info("cnp chunk %d: %s", chunk, row)
-        bar.update(n_steps)
+        bar.update(cnp_cfg.steps_per_chunk)
         bar.set_postfix(val_nll=f"{row['validation_nll']:.3f}")
     bar.close()
     return state.model, history
 
 
 def evaluate_stage(env: Environment, norml_cfg: NormlConfig, cnp_cfg: CNPConfig, eval_cfg: EvalConfig,
-                   meta_params, cnp_model, settings: tuple[Setting, ...], seed: int) -> dict[str, TaskEvaluation]:
-    """Adapt and evaluate on the target tasks for every setting -> {setting: TaskEvaluation}."""
+                   meta_params, cnp_model, settings: tuple[Setting, ...], seeds: tuple[int, ...],
+                   mesh=None) -> dict[str, TaskEvaluation]:
+    """Adapt and evaluate on the target tasks for every setting and seed.
+
+    -> ``{setting: TaskEvaluation}`` with leaves ``[seeds, tasks, eval_seeds, ...]``.
+    """
     cnp = CNP(env.obs_dim, env.act_dim, cnp_cfg)
     targets = env.task_params(jnp.asarray(env.target_task_ids))
-    key = jax.random.fold_in(jax.random.PRNGKey(seed), 2)
+    keys = seed_keys(seeds, 2)
     results = {}
     for setting in tqdm(settings, desc="evaluate", unit="setting", dynamic_ncols=True):
-        evaluate = jax.jit(
-            lambda m, c, t, k: evaluate_tasks(env, norml_cfg, cnp, m, c, t, k, eval_cfg,
-                                              setting.n_context_transitions)
-        )
-        results[setting.name] = jax.device_get(evaluate(meta_params, cnp_model, targets, key))
+        evaluate = lambda m, c, k: evaluate_tasks(env, norml_cfg, cnp, m, c, targets, k, eval_cfg,
+                                                  setting.n_context_transitions, mesh)
+        results[setting.name] = jax.device_get(
+            jax.jit(seed_map(evaluate, len(seeds)))(meta_params, cnp_model, keys))
     return results
 
 
@@ -294,24 +343,28 @@ def validate_config(cfg, spec: ExperimentSpec) -> None:
 def run_experiment(cfg, spec: ExperimentSpec) -> dict:
     """Run (or resume) the whole protocol for ``cfg`` -> the results record also saved to disk.
 
-    ``cfg`` is an experiment config with fields ``out, seed, overwrite, env, norml, cnp, eval,
-    meta_chunk_iterations``.
+    ``cfg`` is an experiment config with fields ``out, seed, seeds, overwrite, env, norml, cnp,
+    eval, meta_chunk_iterations``. Seeds ``seed .. seed + seeds - 1`` train together (vmapped);
+    with several devices the task axes are sharded over all of them.
     """
     validate_config(cfg, spec)
     out = Path(cfg.out)
     resuming = prepare_run_folder(out, cfg, cfg.overwrite)
     _setup_logging(out)
     log.info("%s run in %s (%s)", cfg.env.name, out, "resuming" if resuming else "new")
+    seeds = tuple(range(cfg.seed, cfg.seed + cfg.seeds))
+    mesh = batch_mesh()
+    log.info("seeds %s on %d device(s): %s", seeds, jax.device_count(), jax.devices())
     seconds = {}
     start = time.perf_counter()
-    meta_params = meta_train_stage(cfg.env, cfg.norml, out, cfg.seed, cfg.meta_chunk_iterations)
+    meta_params = meta_train_stage(cfg.env, cfg.norml, out, seeds, cfg.meta_chunk_iterations, mesh)
     seconds["meta_train"] = time.perf_counter() - start
     start = time.perf_counter()
-    cnp_model, cnp_history = cnp_stage(cfg.env, cfg.cnp, out, cfg.seed)
+    cnp_model, cnp_history = cnp_stage(cfg.env, cfg.cnp, out, seeds, mesh)
     seconds["cnp_train"] = time.perf_counter() - start
     start = time.perf_counter()
     evaluations = evaluate_stage(cfg.env, cfg.norml, cfg.cnp, cfg.eval, meta_params, cnp_model,
-                                 spec.settings, cfg.seed)
+                                 spec.settings, seeds, mesh)
     seconds["evaluate"] = time.perf_counter() - start
     start = time.perf_counter()
     record = report.results_record(cfg.env, spec, evaluations, seconds, cnp_history)

@@ -1,10 +1,12 @@
 """Results in the paper's format: the ``results.json`` record, the Markdown table and figures.
 
 ``results.json`` is an object ``{env, metric, rows, ...}``; each row is
-``{setting, method, mean, std, median, n_tasks, n_seeds, per_task, frac_worse_than_pre}``.
-``per_task`` is the metric of every target task averaged over seeds, in task order; mean, std and
-median are taken over ``per_task``; ``frac_worse_than_pre`` counts (task, seed) cases whose
-adapted policy scored worse than the unadapted meta-policy.
+``{setting, method, mean, std, median, n_tasks, n_seeds, per_task, frac_worse_than_pre,
+n_train_seeds, per_train_seed_mean, mean_ci95}``. ``n_seeds`` counts every (training seed,
+evaluation seed) pair; ``per_task`` is the metric of every target task averaged over them, in task
+order; mean, std and median are taken over ``per_task``; ``frac_worse_than_pre`` counts cases whose
+adapted policy scored worse than the unadapted meta-policy; ``mean_ci95`` is the 95% Student-t
+interval of the mean over independent training seeds (``null`` for one seed).
 """
 
 from __future__ import annotations
@@ -12,7 +14,9 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
+import jax
 import numpy as np
+from scipy import stats as scipy_stats
 
 from mwcnp_jax.adapt import METHODS
 from mwcnp_jax.io import atomic_write_bytes
@@ -25,15 +29,38 @@ def metric_values(returns: np.ndarray, metric: str) -> np.ndarray:
     return -returns if metric == "post_update_loss" else returns
 
 
+def merge_seeds(evaluation):
+    """Fold the training-seed axis into the evaluation-seed axis: ``[S, T, E, ...] -> [T, S*E, ...]``.
+
+    Case ``(task, 0)`` is then the first training seed's first evaluation seed.
+    """
+    def merge(x):
+        x = np.asarray(x)
+        return np.swapaxes(x, 0, 1).reshape(x.shape[1], x.shape[0] * x.shape[2], *x.shape[3:])
+
+    return jax.tree_util.tree_map(merge, evaluation)
+
+
+def mean_ci95(per_seed: np.ndarray) -> list[float] | None:
+    """95% Student-t interval of the mean of independent per-seed values (None for one seed)."""
+    if len(per_seed) < 2:
+        return None
+    half = scipy_stats.t.ppf(0.975, len(per_seed) - 1) * per_seed.std(ddof=1) / np.sqrt(len(per_seed))
+    return [float(per_seed.mean() - half), float(per_seed.mean() + half)]
+
+
 def results_record(env, spec, evaluations: dict, stage_seconds: dict, cnp_history: list) -> dict:
+    """``evaluations``: ``{setting: TaskEvaluation}`` with leaves ``[train_seeds, tasks, eval_seeds]``."""
     rows = []
     for setting in spec.settings:
-        evaluation = evaluations[setting.name]
-        pre = np.asarray(evaluation.returns["PRE"])  # [tasks, seeds]
+        by_seed = evaluations[setting.name]
+        evaluation = merge_seeds(by_seed)
+        pre = np.asarray(evaluation.returns["PRE"])  # [tasks, cases]
         for method in TABLE_METHODS:
             returns = np.asarray(evaluation.returns[method])
             values = metric_values(returns, spec.metric)
             per_task = values.mean(axis=1)
+            per_train_seed = metric_values(np.asarray(by_seed.returns[method]), spec.metric).mean((1, 2))
             rows.append({
                 "setting": setting.name,
                 "method": method,
@@ -44,10 +71,13 @@ def results_record(env, spec, evaluations: dict, stage_seconds: dict, cnp_histor
                 "n_seeds": int(values.shape[1]),
                 "per_task": [float(v) for v in per_task],
                 "frac_worse_than_pre": None if method == "PRE" else float(np.mean(returns < pre)),
+                "n_train_seeds": int(len(per_train_seed)),
+                "per_train_seed_mean": [float(v) for v in per_train_seed],
+                "mean_ci95": mean_ci95(per_train_seed),
             })
     lengths = {
         setting.name: {
-            kind: [float(v) for v in np.asarray(evaluations[setting.name].episode_length[kind]).mean(1)]
+            kind: [float(v) for v in merge_seeds(evaluations[setting.name]).episode_length[kind].mean(1)]
             for kind in ("real", "imagined")
         }
         for setting in spec.settings
@@ -68,8 +98,9 @@ def markdown_table(record: dict, spec) -> str:
     lines = [
         f"# {record['env']}: {metric} on {len(record['target_task_ids'])} unseen target tasks",
         "",
-        f"| setting | method | {metric}: mean +- std (median) | paper | worse than PRE | tasks x seeds |",
-        "|---|---|---|---|---|---|",
+        f"| setting | method | {metric}: mean +- std (median) | 95% CI of the mean over training seeds "
+        "| paper | worse than PRE | tasks x seeds |",
+        "|---|---|---|---|---|---|---|",
     ]
     for row in record["rows"]:
         paper = spec.paper.get(row["setting"], {}).get(row["method"])
@@ -78,9 +109,11 @@ def markdown_table(record: dict, spec) -> str:
             median = "-" if paper.get("median") is None else f"{paper['median']:.2f}"
             paper_text = f"{paper['mean']:.2f} +- {paper['std']:.2f} ({median})"
         worse = "-" if row["frac_worse_than_pre"] is None else f"{100 * row['frac_worse_than_pre']:.0f}%"
+        ci = row.get("mean_ci95")
+        ci_text = "-" if ci is None else f"[{ci[0]:.2f}, {ci[1]:.2f}] ({row['n_train_seeds']} seeds)"
         lines.append(
             f"| {row['setting']} | {row['method']} | {row['mean']:.2f} +- {row['std']:.2f} "
-            f"({row['median']:.2f}) | {paper_text} | {worse} | {row['n_tasks']} x {row['n_seeds']} |"
+            f"({row['median']:.2f}) | {ci_text} | {paper_text} | {worse} | {row['n_tasks']} x {row['n_seeds']} |"
         )
     for setting, lengths in record.get("episode_length_per_task", {}).items():
         real, imagined = np.asarray(lengths["real"]), np.asarray(lengths["imagined"])
@@ -213,6 +246,8 @@ FIGURES = {
 
 
 def write_figures(env, spec, evaluations, record, folder: Path) -> None:
+    """All of ``spec.figures``; ``evaluations`` as for :func:`results_record`."""
     folder.mkdir(parents=True, exist_ok=True)
+    merged = {name: merge_seeds(evaluation) for name, evaluation in evaluations.items()}
     for name in spec.figures:
-        FIGURES[name](env, spec, evaluations, record, folder)
+        FIGURES[name](env, spec, merged, record, folder)

@@ -1,0 +1,50 @@
+"""Spreading batch axes over devices with ``jax.sharding``.
+
+One 1-D mesh over all visible devices (axis ``"batch"``) carries whichever leading axis a stage
+batches: the tasks of a meta-iteration, the target tasks of an evaluation, the task batches of a
+CNP step. :func:`constrain` marks that axis as sharded inside a jitted function and XLA's
+partitioner spreads the work; parameters stay replicated. With one device :func:`batch_mesh`
+returns ``None`` and every call here is the identity, so a single device costs nothing.
+
+Multi-host runs: call ``jax.distributed.initialize()`` in every process before anything else
+(see the README); ``jax.devices()`` then lists every host's devices and the same mesh spans them.
+"""
+
+from __future__ import annotations
+
+import jax
+from jax.sharding import Mesh, NamedSharding, PartitionSpec
+
+AXIS = "batch"
+
+
+def batch_mesh(devices=None) -> Mesh | None:
+    """A 1-D mesh over ``devices`` (default: all), or ``None`` for a single device."""
+    devices = list(jax.devices() if devices is None else devices)
+    if len(devices) < 2:
+        return None
+    return Mesh(devices, (AXIS,))
+
+
+def constrain(tree, mesh: Mesh | None):
+    """Shard the leading axis of every leaf whose leading size divides evenly over ``mesh``.
+
+    Other leaves (scalars, uneven sizes) are left to the partitioner. Use inside ``jit``.
+    """
+    if mesh is None:
+        return tree
+    sharded = NamedSharding(mesh, PartitionSpec(AXIS))
+
+    def one(x):
+        if getattr(x, "ndim", 0) >= 1 and x.shape[0] % mesh.size == 0:
+            return jax.lax.with_sharding_constraint(x, sharded)
+        return x
+
+    return jax.tree_util.tree_map(one, tree)
+
+
+def replicate(tree, mesh: Mesh | None):
+    """Place ``tree`` on every device of ``mesh`` (outside ``jit``); identity without a mesh."""
+    if mesh is None:
+        return tree
+    return jax.device_put(tree, NamedSharding(mesh, PartitionSpec()))
