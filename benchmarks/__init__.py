@@ -6,4 +6,4 @@ timings) to ``--out`` (default ``benchmarks/results/``). ``benchmarks/RESULTS.md
 measured tables.
 """
 
-BENCHMARKS = ("meta_iteration", "cnp_throughput", "hallucination", "compile_times")
+BENCHMARKS = ("meta_iteration", "cnp_throughput", "hallucination", "compile_times", "seeds")

@@ -1,0 +1,82 @@
+"""N seeds trained together against N separate runs: one chunk of NoRML meta-training and one of
+CNP training (point agent, reference config), for N = 1, 2, 4, 8.
+
+"Together" is one jitted ``vmap`` over the seed axis of ``MetaTrainer.run`` / ``CNPTrainer.run``
+(what ``--seeds N`` runs); "separate" calls the single-seed jitted function N times in a row
+(what N runs of the experiment would do, without their start-up and compile). Both are timed in
+the same process after compiling.
+
+    python -m benchmarks.seeds [--quick] [--out DIR]
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from benchmarks import common
+from mwcnp_jax.cnp import CNP, CNPConfig, CNPTrainer, fit_normalizer, to_device_dataset
+from mwcnp_jax.envs.point import PointEnv
+from mwcnp_jax.norml import REFERENCE_CONFIGS, MetaTrainer
+
+
+def _meta(n_seeds: int, n_iterations: int, repeats: int) -> dict:
+    trainer = MetaTrainer(PointEnv(), REFERENCE_CONFIGS["point_norml"])
+    keys = jax.random.split(jax.random.PRNGKey(0), n_seeds)
+    states = jax.vmap(trainer.init)(keys)
+    together = jax.jit(jax.vmap(lambda s, k: trainer.run(s, k, n_iterations)))
+    single = jax.jit(lambda s, k: trainer.run(s, k, n_iterations))
+    one = lambda i: jax.tree_util.tree_map(lambda x: x[i], states)
+    return {
+        "together": common.time_call(lambda: together(states, keys), repeats),
+        "separate": common.time_call(lambda: [single(one(i), keys[i]) for i in range(n_seeds)], repeats),
+    }
+
+
+def _cnp(n_seeds: int, n_steps: int, repeats: int) -> dict:
+    rng = np.random.default_rng(0)
+    obs = rng.standard_normal((256, 500, 2)).astype(np.float32)
+    action = rng.uniform(-1, 1, (256, 500, 2)).astype(np.float32)
+    next_obs = obs + 0.1 * action
+    mask = np.ones((256, 500), bool)
+    data = to_device_dataset(obs, action, next_obs, mask)
+    trainer = CNPTrainer(CNP(2, 2, CNPConfig(max_context=10, n_targets=32, batch_tasks=64)))
+    normalizer = fit_normalizer(obs, action, next_obs, mask)
+    keys = jax.random.split(jax.random.PRNGKey(1), n_seeds)
+    states = jax.vmap(lambda k: trainer.init(k, normalizer))(keys)
+    stacked = jax.tree_util.tree_map(lambda x: jnp.stack([x] * n_seeds), data)
+    together = jax.jit(jax.vmap(lambda s, k, d: trainer.run(s, k, d, n_steps)))
+    single = jax.jit(lambda s, k: trainer.run(s, k, data, n_steps))
+    one = lambda i: jax.tree_util.tree_map(lambda x: x[i], states)
+    return {
+        "together": common.time_call(lambda: together(states, keys, stacked), repeats),
+        "separate": common.time_call(lambda: [single(one(i), keys[i]) for i in range(n_seeds)], repeats),
+    }
+
+
+def run(quick: bool = False, out=common.DEFAULT_OUT) -> dict:
+    seed_counts = (1, 2, 4) if quick else (1, 2, 4, 8)
+    n_iterations, n_steps, repeats = (5, 50, 2) if quick else (20, 200, 3)
+    rows, records = [], []
+    for stage, measure, work in (("meta-train", _meta, n_iterations), ("cnp", _cnp, n_steps)):
+        for n_seeds in seed_counts:
+            timing = measure(n_seeds, work, repeats)
+            together, separate = timing["together"]["median_s"], timing["separate"]["median_s"]
+            records.append({"stage": stage, "n_seeds": n_seeds, "work": work, **timing,
+                            "speedup": separate / together})
+            rows.append([stage, n_seeds, work, common.fmt_s(together), common.fmt_s(separate),
+                         f"{separate / together:.2f}x"])
+    table = common.print_table(
+        "N seeds together (one vmap) vs N separate runs",
+        ["stage", "seeds", "iterations / steps", "together", "separate", "speed-up"], rows)
+    record = {"rows": records, "table": table}
+    common.write_record(out, "seeds", record, quick)
+    return record
+
+
+if __name__ == "__main__":
+    args = common.parser(__doc__.splitlines()[0]).parse_args()
+    run(args.quick, args.out)
