@@ -36,7 +36,7 @@ from mwcnp_jax.envs.base import Environment
 from mwcnp_jax.io import atomic_write_json, atomic_write_text, read_json
 from mwcnp_jax import report
 from mwcnp_jax.norml import MetaTrainer, NormlConfig
-from mwcnp_jax.sharding import batch_mesh
+from mwcnp_jax.sharding import batch_mesh, to_host
 
 log = logging.getLogger("mwcnp_jax")
 
@@ -50,7 +50,7 @@ class NumericalFaultError(RuntimeError):
 
 
 def _check_skipped(stage: str, metrics: dict, chunk: int) -> None:
-    skipped = int(np.sum(jax.device_get(metrics["update_skipped"])))
+    skipped = int(np.sum(to_host(metrics["update_skipped"])))
     total = int(np.size(metrics["update_skipped"]))
     if skipped:
         log.warning("%s chunk %d: %d of %d updates skipped for non-finite gradients", stage, chunk, skipped, total)
@@ -148,7 +148,7 @@ def _write_jsonl(path: Path, rows: list[dict]) -> None:
 
 
 def _chunk_summary(metrics: dict, chunk: int) -> dict:
-    host = jax.device_get(metrics)
+    host = to_host(metrics)
     row = {"chunk": chunk}
     for name, values in host.items():
         values = np.asarray(values)
@@ -219,12 +219,12 @@ def meta_train_stage(env: Environment, norml_cfg: NormlConfig, out: Path, seeds:
     for chunk in range(done_chunks, n_chunks):
         state, metrics, batch_log = run_chunk(state, fold_all(root_keys, chunk + 1))
         _check_skipped("meta-train", metrics, chunk)
-        batch_log = jax.device_get(batch_log)  # leaves [seeds, iterations, tasks, ...]
+        batch_log = to_host(batch_log)  # leaves [seeds, iterations, tasks, ...]
         first = chunk * chunk_iterations
         for i, writer in enumerate(writers):
             _append_log(writer, env, jax.tree_util.tree_map(lambda x: x[i], batch_log), first)
         history.append(_chunk_summary(metrics, chunk))
-        save_checkpoint(ckpt_path, state, {"chunks_done": chunk + 1, "history": history})
+        save_checkpoint(ckpt_path, to_host(state), {"chunks_done": chunk + 1, "history": history})
         _write_jsonl(out / "logs" / "meta_train.jsonl", history)
         log.info("meta-train chunk %d: %s", chunk, history[-1])
         bar.update(chunk_iterations)
@@ -281,7 +281,7 @@ def cnp_stage(env: Environment, cnp_cfg: CNPConfig, out: Path, seeds: tuple[int,
     val_keys = fold_all(root_keys, 10**6)
 
     def validation_row(model) -> dict:
-        nll, bce = jax.device_get(validate(model, val_keys, val_data))
+        nll, bce = to_host(validate(model, val_keys, val_data))
         return {"validation_nll": float(np.mean(nll)), "validation_termination_bce": float(np.mean(bce))}
 
     if not history:
@@ -292,9 +292,9 @@ def cnp_stage(env: Environment, cnp_cfg: CNPConfig, out: Path, seeds: tuple[int,
         state, metrics = run_chunk(state, fold_all(root_keys, chunk + 1), train_data)
         _check_skipped("cnp", metrics, chunk)
         row = _chunk_summary(metrics, chunk)
-        row.update(step=int(np.max(state.step)), **validation_row(state.model))
+        row.update(step=int(np.max(to_host(state.step))), **validation_row(state.model))
         history.append(row)
-        save_checkpoint(ckpt_path, state, {"chunks_done": chunk + 1, "history": history})
+        save_checkpoint(ckpt_path, to_host(state), {"chunks_done": chunk + 1, "history": history})
         _write_jsonl(out / "logs" / "cnp.jsonl", history)
         log.info("cnp chunk %d: %s", chunk, row)
         bar.update(cnp_cfg.steps_per_chunk)
@@ -317,7 +317,7 @@ def evaluate_stage(env: Environment, norml_cfg: NormlConfig, cnp_cfg: CNPConfig,
     for setting in tqdm(settings, desc="evaluate", unit="setting", dynamic_ncols=True):
         evaluate = lambda m, c, k: evaluate_tasks(env, norml_cfg, cnp, m, c, targets, k, eval_cfg,
                                                   setting.n_context_transitions, mesh)
-        results[setting.name] = jax.device_get(
+        results[setting.name] = to_host(
             jax.jit(seed_map(evaluate, len(seeds)))(meta_params, cnp_model, keys))
     return results
 

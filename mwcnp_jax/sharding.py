@@ -43,8 +43,10 @@ def constrain(tree, mesh: Mesh | None):
     return jax.tree_util.tree_map(one, tree)
 
 
-def replicate(tree, mesh: Mesh | None):
-    """Place ``tree`` on every device of ``mesh`` (outside ``jit``); identity without a mesh."""
-    if mesh is None:
-        return tree
-    return jax.device_put(tree, NamedSharding(mesh, PartitionSpec()))
+def to_host(tree):
+    """Fetch ``tree`` as numpy arrays; across hosts, gather every process's shards first."""
+    if jax.process_count() > 1:
+        from jax.experimental import multihost_utils
+
+        return multihost_utils.process_allgather(tree, tiled=True)
+    return jax.device_get(tree)
