@@ -8,6 +8,7 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 ROOT = Path(__file__).parents[1]
@@ -86,3 +87,21 @@ def test_bad_input_gets_one_line_error(tmp_path, args, message):
     result = run_point([*TINY, "--out", str(tmp_path / "bad"), *args])
     assert result.returncode != 0
     assert message in result.stderr and "Traceback" not in result.stderr
+
+
+@pytest.mark.parametrize("experiment, args, settings", [
+    ("walker", [], {"1-rollout"}),
+    ("cartpole", ["--norml.n-iterations", "20", "--meta-chunk-iterations", "20", "--env.horizon", "100",
+                  "--cnp.n-steps", "100", "--cnp.steps-per-chunk", "100", "--eval.n-seeds", "1"],
+     {"5-tuples", "50-tuples"}),
+])
+def test_other_quick_presets_run_on_the_cpu(tmp_path, experiment, args, settings):
+    env = dict(os.environ, PYTHONPATH=str(ROOT))
+    result = subprocess.run([sys.executable, "-m", "experiments", experiment, "--preset", "quick", *args,
+                             "--out", str(tmp_path / "run")], capture_output=True, text=True, cwd=ROOT, env=env)
+    assert result.returncode == 0, result.stderr[-3000:]
+    record = json.loads((tmp_path / "run" / "results.json").read_text())
+    assert record["env"] == experiment and record["metric"] == "post_update_return"
+    assert {row["setting"] for row in record["rows"]} == settings
+    assert all(np.isfinite(row["mean"]) for row in record["rows"])
+    assert list((tmp_path / "run" / "figures").glob("*.png"))
