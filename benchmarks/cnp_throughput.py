@@ -25,7 +25,6 @@ same batches, same Adam update; the library's ``cnp.py`` is untouched):
 from __future__ import annotations
 
 import dataclasses
-import math
 
 import jax
 import jax.numpy as jnp

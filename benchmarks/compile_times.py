@@ -14,7 +14,6 @@ experiments' default; ``--quick``: ``rbg`` only and smaller chunks); ``jax.clear
 
 from __future__ import annotations
 
-import dataclasses
 import statistics
 import time
 

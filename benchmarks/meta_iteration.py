@@ -24,7 +24,6 @@ import importlib.util
 import time
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 
 from benchmarks import common

@@ -11,7 +11,6 @@ the same process after compiling.
 
 from __future__ import annotations
 
-import dataclasses
 
 import jax
 import jax.numpy as jnp

@@ -8,7 +8,6 @@ import argparse
 import contextlib
 import dataclasses
 import io
-import re
 import sys
 from pathlib import Path
 from typing import Callable, Sequence, TypeVar

@@ -28,7 +28,7 @@ import jax.numpy as jnp
 import numpy as np
 from tqdm.auto import tqdm
 
-from mwcnp_jax.adapt import METHODS, EvalConfig, TaskEvaluation, evaluate_tasks
+from mwcnp_jax.adapt import EvalConfig, TaskEvaluation, evaluate_tasks
 from mwcnp_jax.checkpoint import load_checkpoint, save_checkpoint
 from mwcnp_jax.cnp import CNP, CNPConfig, CNPTrainer, fit_normalizer, to_device_dataset
 from mwcnp_jax.data import DatasetWriter, load_dataset

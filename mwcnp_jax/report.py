@@ -18,7 +18,6 @@ import jax
 import numpy as np
 from scipy import stats as scipy_stats
 
-from mwcnp_jax.adapt import METHODS
 from mwcnp_jax.io import atomic_write_bytes
 
 TABLE_METHODS = ("MWCNP", "NORML-1", "ORACLE", "PRE", "OFFSET")

@@ -10,7 +10,6 @@ from mwcnp_jax.norml import (
     MetaTrainer,
     NormlConfig,
     discounted_returns,
-    inner_update,
     linear_baseline,
     make_networks,
     outer_loss,

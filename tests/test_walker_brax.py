@@ -16,7 +16,7 @@ import pytest
 from brax.envs.base import Env
 from brax.envs.wrappers import training
 
-from mwcnp_jax.envs.walker import WalkerEnv, WalkerParams
+from mwcnp_jax.envs.walker import WalkerParams
 from mwcnp_jax.envs.walker_brax import (
     BraxWalker,
     compat_device_put_replicated,

@@ -24,7 +24,7 @@ import numpy as np
 import pytest
 
 from mwcnp_jax.envs import walker_native
-from mwcnp_jax.envs.walker import WalkerEnv, WalkerParams, WalkerState, load_mj_model
+from mwcnp_jax.envs.walker import WalkerEnv, load_mj_model
 from mwcnp_jax.norml import MetaTrainer, NormlConfig
 from mwcnp_jax.rollout import real_rollout
 
