@@ -367,7 +367,7 @@ def run_experiment(cfg, spec: ExperimentSpec) -> dict:
                                  spec.settings, seeds, mesh)
     seconds["evaluate"] = time.perf_counter() - start
     start = time.perf_counter()
-    record = report.results_record(cfg.env, spec, evaluations, seconds, cnp_history)
+    record = report.results_record(cfg.env, spec, evaluations, cnp_history)
     report.write_figures(cfg.env, spec, evaluations, record, out / "figures")
     seconds["report"] = time.perf_counter() - start
     record["stage_seconds"] = seconds

@@ -48,7 +48,7 @@ def mean_ci95(per_seed: np.ndarray) -> list[float] | None:
     return [float(per_seed.mean() - half), float(per_seed.mean() + half)]
 
 
-def results_record(env, spec, evaluations: dict, stage_seconds: dict, cnp_history: list) -> dict:
+def results_record(env, spec, evaluations: dict, cnp_history: list) -> dict:
     """``evaluations``: ``{setting: TaskEvaluation}`` with leaves ``[train_seeds, tasks, eval_seeds]``."""
     rows = []
     for setting in spec.settings:
