@@ -27,6 +27,7 @@ import jax
 import numpy as np
 
 from benchmarks import common
+from mwcnp_jax.envs import cartpole as cp
 from mwcnp_jax.envs.point import GOAL, OBS_SCALE, POSITION_BOUND
 from mwcnp_jax.norml import (
     REFERENCE_CONFIGS,
@@ -64,6 +65,47 @@ class NumpyPointEnv:
         return self.position * OBS_SCALE, reward, False, {}
 
 
+class NumpyCartpoleEnv:
+    """The cart-pole with a biased angle sensor as a gym-style Python object (classic equations)."""
+
+    def __init__(self, bias: float, rng: np.random.Generator, terminate: bool = True):
+        self.bias, self.rng, self.terminate = bias, rng, terminate
+        self.physics = np.zeros(4)
+
+    def _obs(self) -> np.ndarray:
+        return (self.physics + np.array([0.0, 0.0, self.bias, 0.0])).astype(np.float32)
+
+    def reset(self) -> np.ndarray:
+        self.physics = self.rng.uniform(-0.05, 0.05, 4)
+        return self._obs()
+
+    def step(self, action: np.ndarray):
+        x, x_dot, theta, theta_dot = self.physics
+        force = cp.FORCE_MAG * float(np.clip(action[0], -1.0, 1.0))
+        cos, sin = np.cos(theta), np.sin(theta)
+        temp = (force + cp.POLE_MASS_LENGTH * theta_dot**2 * sin) / cp.TOTAL_MASS
+        theta_acc = (cp.GRAVITY * sin - cos * temp) / (
+            cp.HALF_LENGTH * (4.0 / 3.0 - cp.POLE_MASS * cos**2 / cp.TOTAL_MASS))
+        x_acc = temp - cp.POLE_MASS_LENGTH * theta_acc * cos / cp.TOTAL_MASS
+        self.physics = np.array([x + cp.TAU * x_dot, x_dot + cp.TAU * x_acc,
+                                 theta + cp.TAU * theta_dot, theta_dot + cp.TAU * theta_acc])
+        done = abs(self.physics[0]) >= cp.X_LIMIT or abs(self.physics[2]) >= cp.THETA_LIMIT
+        return self._obs(), 1.0, bool(done) and self.terminate, {}
+
+
+def numpy_envs(env, terminate: bool = True):
+    """``make(task_id, rng) -> numpy env`` for the point agent or the cart-pole.
+
+    ``terminate=False`` runs cart-pole episodes to the horizon: the work of a trained policy.
+    """
+    params = env.task_params(env.train_task_ids)
+    if env.name == "point":
+        phis = np.asarray(params.phi)
+        return lambda task, rng: NumpyPointEnv(phis[task])
+    biases = np.asarray(params.bias)
+    return lambda task, rng: NumpyCartpoleEnv(float(biases[task]), rng, terminate)
+
+
 def numpy_policy(policy_params):
     """The Gaussian policy as numpy: ``(obs [n, d], rng) -> actions [n, a]``."""
     host = jax.device_get(policy_params)["params"]
@@ -88,22 +130,33 @@ def sample_task(envs: list[NumpyPointEnv], act, rng, horizon: int) -> Transition
     states = [[state[i]] for i in range(n)]
     actions = [[] for _ in range(n)]
     rewards = [[] for _ in range(n)]
-    for _ in range(horizon):
+    alive = np.ones(n, bool)
+    mask = np.zeros((n, horizon), bool)
+    dones = np.zeros((n, horizon), bool)
+    for t in range(horizon):
+        if not alive.any():
+            break
         action = act(state, rng)  # one policy call per step on the task's batch
-        new_state = np.empty_like(state)
-        for i, env in enumerate(envs):  # each environment stepped on its own
+        new_state = state.copy()
+        for i, env in enumerate(envs):  # each live environment stepped on its own
+            if not alive[i]:
+                continue
             obs, reward, done, _ = env.step(action[i])
             new_state[i] = obs
+            mask[i, t], dones[i, t] = True, done
+            alive[i] = not done
             states[i].append(obs)
             actions[i].append(action[i])
             rewards[i].append(reward)
         state = new_state
-    obs = np.asarray(states, np.float32)  # [n, T + 1, d]
-    return Transition(obs[:, :-1], np.asarray(actions, np.float32), np.asarray(rewards, np.float32),
-                      obs[:, 1:], np.zeros((n, horizon), bool), np.ones((n, horizon), bool))
+    act_dim = len(actions[0][0])
+    pad = lambda rows, width, fill: np.asarray([r + [fill] * (width - len(r)) for r in rows], np.float32)
+    obs = pad(states, horizon + 1, np.zeros_like(state[0]))  # [n, T + 1, d]
+    return Transition(obs[:, :-1], pad(actions, horizon, np.zeros(act_dim, np.float32)),
+                      pad(rewards, horizon, 0.0), obs[:, 1:], dones, mask)
 
 
-def make_reference(env, cfg):
+def make_reference(env, cfg, terminate: bool = True):
     """The sequential reference iteration; returns ``iterate(state, task_ids, rng) -> state``."""
     trainer = MetaTrainer(env, cfg)
     nets = trainer.nets
@@ -120,13 +173,13 @@ def make_reference(env, cfg):
         return MetaTrainState(optax.apply_updates(state.params, updates), opt_state,
                               state.iteration + 1, state.skipped_updates), loss
 
-    phis = np.asarray(env.task_params(env.train_task_ids).phi)
+    make_env = numpy_envs(env, terminate)
 
     def iterate(state: MetaTrainState, task_ids: np.ndarray, rng) -> MetaTrainState:
         act = numpy_policy(state.params.policy)
         inner, outer = [], []
         for task in task_ids:
-            envs = [NumpyPointEnv(phis[task]) for _ in range(cfg.rollouts_per_task)]
+            envs = [make_env(task, rng) for _ in range(cfg.rollouts_per_task)]
             batch = sample_task(envs, act, rng, env.horizon)
             adapted = inner_fn(state.params, batch)
             outer.append(sample_task(envs, numpy_policy(adapted), rng, env.horizon))
@@ -138,8 +191,8 @@ def make_reference(env, cfg):
     return trainer, iterate
 
 
-def time_reference(env, cfg, repeats: int) -> dict:
-    trainer, iterate = make_reference(env, cfg)
+def time_reference(env, cfg, repeats: int, warmup: int = 2, terminate: bool = True) -> dict:
+    trainer, iterate = make_reference(env, cfg, terminate)
     state = trainer.init(jax.random.PRNGKey(0))
     rng = np.random.default_rng(0)
     pool = np.arange(len(env.train_task_ids))
@@ -149,7 +202,7 @@ def time_reference(env, cfg, repeats: int) -> dict:
         holder["state"] = iterate(holder["state"], rng.choice(pool, cfg.tasks_per_iteration), rng)
         return holder["state"]
 
-    return common.time_call(once, repeats, warmup=2)
+    return common.time_call(once, repeats, warmup=warmup)
 
 
 # ---------------------------------------------------------------- the jitted iteration
@@ -282,15 +335,28 @@ def run(quick: bool = False, out=common.DEFAULT_OUT) -> dict:
             once = jax_step_timer(cp_env, cp_cfg, host_log=False)
             first = compile_seconds(once)
             t = common.time_call(once, repeats=3 if quick else 5)
+            reps = 2 if quick else 3
+            ref_init = time_reference(cp_env, cp_cfg, repeats=reps, warmup=1)
+            ref_full = time_reference(cp_env, cp_cfg, repeats=reps, warmup=1, terminate=False)
             rate = steps_per_iteration(cp_env, cp_cfg) / t["median_s"]
             record["cartpole"] = {"config": dataclasses.asdict(cp_cfg), "timing": t,
                                   "first_call_s": first, "env_steps_per_s": rate,
-                                  "horizon": cp_env.horizon}
+                                  "horizon": cp_env.horizon,
+                                  "sequential_reference_initial_policy": ref_init,
+                                  "sequential_reference_full_horizon": ref_full,
+                                  "speedup_initial_policy": ref_init["median_s"] / t["median_s"],
+                                  "speedup_full_horizon": ref_full["median_s"] / t["median_s"]}
+            ratio_text = lambda ref: f"{ref['median_s'] / t['median_s']:.1f}x"
             record["cartpole_table"] = common.print_table(
                 f"meta-iteration, cartpole reference config ({cp_cfg.tasks_per_iteration} tasks x "
-                f"{cp_cfg.rollouts_per_task} rollouts x 2 phases x horizon {cp_env.horizon})",
-                ["median / iteration", "env steps/s", "first call (compile)"],
-                [[common.fmt_s(t["median_s"]), common.fmt_rate(rate), f"{first:.1f} s"]])
+                f"{cp_cfg.rollouts_per_task} rollouts x 2 phases x horizon {cp_env.horizon}; the jitted "
+                "step always scans the horizon, masking steps after termination)",
+                ["implementation", "median / iteration", "speed of the jitted step vs it"],
+                [["MetaTrainer.step (jit)", common.fmt_s(t["median_s"]), "1x"],
+                 ["sequential, untrained policy (episodes end early)", common.fmt_s(ref_init["median_s"]),
+                  ratio_text(ref_init)],
+                 ["sequential, episodes to the horizon (a trained policy's work)",
+                  common.fmt_s(ref_full["median_s"]), ratio_text(ref_full)]])
         except Exception as err:  # an env still being written must not sink the suite
             record["cartpole"] = {"error": repr(err)}
             print(f"[meta_iteration] cartpole skipped: {err!r}")
