@@ -3,7 +3,7 @@
 Entry points as the point experiment (``experiments/point.py``, preset ``paper``) jits them:
 ``MetaTrainer.run`` over a chunk of 100 iterations (reference config, 10 tasks x 25 rollouts),
 ``MetaTrainer.step``, ``CNPTrainer.run`` over a chunk of 500 steps (64 task batches, up to 10
-context + 32 targets, on a synthetic point dataset), ``CNPTrainer.step``, and ``evaluate_tasks``
+context + 32 targets, on a synthetic point dataset), ``CNPTrainer.step``, and ``Evaluator.evaluate_tasks``
 over the 10 target tasks with the default ``EvalConfig`` (25 adaptation rollouts, 25 evaluation
 rollouts, 5 seeds). Lowering (tracing to StableHLO) and XLA compilation are timed separately,
 under the two PRNG implementations (``threefry2x32``, JAX's default, and ``rbg``, the
@@ -22,7 +22,7 @@ import jax.numpy as jnp
 
 from benchmarks import common
 from benchmarks.cnp_throughput import synthetic
-from mwcnp_jax.adapt import EvalConfig, evaluate_tasks
+from mwcnp_jax.adapt import EvalConfig, Evaluator
 from mwcnp_jax.cnp import CNP, CNPConfig, CNPTrainer
 from mwcnp_jax.norml import REFERENCE_CONFIGS, MetaTrainer
 
@@ -44,7 +44,7 @@ def entry_points(quick: bool):
     cnp_state = cnp_trainer.init(jax.random.PRNGKey(1), normalizer)
     targets = env.task_params(jnp.asarray(env.target_task_ids))
     key = jax.random.PRNGKey(2)
-    evaluate = lambda m, c, t, k: evaluate_tasks(env, norml_cfg, cnp, m, c, t, k, eval_cfg, None)
+    evaluate = Evaluator(env, norml_cfg, cnp, eval_cfg).evaluate_tasks
     return {
         f"MetaTrainer.run ({meta_chunk} iterations)":
             (jax.jit(trainer.run, static_argnums=2), (meta_state, key, meta_chunk)),

@@ -5,7 +5,7 @@ and ``grad``: environments (:mod:`mwcnp_jax.envs`), rollouts, NoRML meta-trainin
 model, and test-time adaptation.
 """
 
-from mwcnp_jax.adapt import METHODS, EvalConfig, evaluate_task, evaluate_tasks
+from mwcnp_jax.adapt import METHODS, EvalConfig, Evaluator
 from mwcnp_jax.cnp import CNP, CNPConfig, CNPModel, CNPTrainer, ContextBatch, fit_normalizer, to_device_dataset
 from mwcnp_jax.data import DatasetError, DatasetWriter, OfflineDataset, load_dataset
 from mwcnp_jax.envs import ENV_NAMES, Environment, StepResult, make
@@ -25,7 +25,7 @@ __all__ = [
     "CNP", "CNPConfig", "CNPModel", "CNPTrainer", "ContextBatch", "DatasetError", "DatasetWriter",
     "ENV_NAMES", "Environment", "EvalConfig", "METHODS", "MetaParams", "MetaTrainState",
     "MetaTrainer", "NormlConfig", "OfflineDataset", "REFERENCE_CONFIGS", "StepResult",
-    "Transition", "batched_real_rollouts", "evaluate_task", "evaluate_tasks", "fit_normalizer",
+    "Transition", "batched_real_rollouts", "Evaluator", "fit_normalizer",
     "imagined_rollout", "inner_update", "load_dataset", "make", "make_networks", "outer_loss",
     "real_rollout", "to_device_dataset", "unroll",
 ]

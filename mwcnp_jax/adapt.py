@@ -83,104 +83,86 @@ def _stack(trees: list) -> PyTree:
     return jax.tree_util.tree_map(lambda *xs: jnp.stack(xs), *trees)
 
 
-def adapted_policies(
-    env: Environment,
-    norml_cfg: NormlConfig,
-    cnp: CNP,
-    meta_params: MetaParams,
-    cnp_model: CNPModel,
-    task_params: PyTree,
-    key: jax.Array,
-    eval_cfg: EvalConfig,
-    n_context_transitions: int | None = None,
-):
-    """Adapt to one task by every method -> ``(policies [methods], real [T], imagined, lengths)``.
+@dataclasses.dataclass(frozen=True)
+class Evaluator:
+    """Test-time adaptation and evaluation for one environment and config; pure, not jitted.
 
-    ``policies`` is the policy params of :data:`METHODS`, stacked on a leading axis. The three
-    adaptation batches are padded to one size so a single inner step is traced for all.
+    ``n_context_transitions`` limits the real data NORML-1 and MWCNP read to the first ``n``
+    transitions of the real rollout (``None``: the whole rollout); with a ``mesh`` the task axis
+    of :meth:`evaluate_tasks` is sharded over its devices.
     """
-    nets = make_networks(env, norml_cfg)
-    act = nets.act_fn(meta_params.policy)
-    real_key, imagine_key = jax.random.split(key)
-    n = eval_cfg.n_adaptation_rollouts
-    real = jax.vmap(lambda k: real_rollout(env, task_params, act, k))(jax.random.split(real_key, n))
-    one_real = first_transitions(jax.tree_util.tree_map(lambda x: x[:1], real), n_context_transitions)
 
-    latent = cnp.latent(cnp_model, as_context(one_real))
-    sample = lambda k, obs, action: cnp.sample_transition(cnp_model, latent, k, obs, action)
-    initial_obs = one_real.obs[0, 0]
-    imagined = jax.vmap(lambda k: imagined_rollout(env, sample, act, k, initial_obs))(
-        jax.random.split(imagine_key, n - 1)
-    )
-    mixed = jax.tree_util.tree_map(lambda a, b: jnp.concatenate([a, b]), one_real, imagined)
+    env: Environment
+    norml_cfg: NormlConfig
+    cnp: CNP
+    eval_cfg: EvalConfig
+    n_context_transitions: int | None = None
+    mesh: Mesh | None = None
 
-    batches = _stack([_pad_rollouts(one_real, n), mixed, real])  # NORML-1, MWCNP, ORACLE
-    adapted = jax.vmap(lambda b: inner_update(nets, norml_cfg, meta_params, b, env.horizon))(batches)
-    offset = meta_params.offset if norml_cfg.use_offset and norml_cfg.variant != "dr" else None
-    offset_only = meta_params.policy if offset is None else jax.tree_util.tree_map(
-        jnp.add, meta_params.policy, offset)
-    policies = _stack([meta_params.policy])
-    policies = jax.tree_util.tree_map(lambda *xs: jnp.concatenate(xs), policies, adapted, _stack([offset_only]))
-    keep = jax.tree_util.tree_map(lambda x: x[: eval_cfg.n_kept_imagined], imagined)
-    lengths = {"real": jnp.mean(jnp.sum(real.mask, -1)), "imagined": jnp.mean(jnp.sum(imagined.mask, -1))}
-    return policies, jax.tree_util.tree_map(lambda x: x[0], one_real), keep, lengths
+    def adapt(self, meta_params: MetaParams, cnp_model: CNPModel, task_params: PyTree, key: jax.Array):
+        """Adapt to one task by every method -> ``(policies [methods], real [T], imagined, lengths)``.
 
+        ``policies`` is the policy params of :data:`METHODS`, stacked on a leading axis. The three
+        adaptation batches are padded to one size so a single inner step is traced for all.
+        """
+        env, norml_cfg, cnp = self.env, self.norml_cfg, self.cnp
+        nets = make_networks(env, norml_cfg)
+        act = nets.act_fn(meta_params.policy)
+        real_key, imagine_key = jax.random.split(key)
+        n = self.eval_cfg.n_adaptation_rollouts
+        real = jax.vmap(lambda k: real_rollout(env, task_params, act, k))(jax.random.split(real_key, n))
+        one_real = first_transitions(jax.tree_util.tree_map(lambda x: x[:1], real), self.n_context_transitions)
 
-def evaluate_task(
-    env: Environment,
-    norml_cfg: NormlConfig,
-    cnp: CNP,
-    meta_params: MetaParams,
-    cnp_model: CNPModel,
-    task_params: PyTree,
-    key: jax.Array,
-    eval_cfg: EvalConfig,
-    n_context_transitions: int | None = None,
-) -> TaskEvaluation:
-    """Adapt by every method and score each with the same evaluation keys (one task, one seed)."""
-    adapt_key, eval_key = jax.random.split(key)
-    policies, real, imagined, lengths = adapted_policies(
-        env, norml_cfg, cnp, meta_params, cnp_model, task_params, adapt_key, eval_cfg,
-        n_context_transitions,
-    )
-    nets = make_networks(env, norml_cfg)
-    eval_keys = jax.random.split(eval_key, eval_cfg.n_eval_rollouts)
+        latent = cnp.latent(cnp_model, as_context(one_real))
+        sample = lambda k, obs, action: cnp.sample_transition(cnp_model, latent, k, obs, action)
+        initial_obs = one_real.obs[0, 0]
+        imagined = jax.vmap(lambda k: imagined_rollout(env, sample, act, k, initial_obs))(
+            jax.random.split(imagine_key, n - 1)
+        )
+        mixed = jax.tree_util.tree_map(lambda a, b: jnp.concatenate([a, b]), one_real, imagined)
 
-    def score(policy):
-        rollouts = jax.vmap(lambda k: real_rollout(env, task_params, nets.act_fn(policy), k))(eval_keys)
-        return jnp.mean(episode_return(rollouts)), jax.tree_util.tree_map(lambda x: x[0], rollouts)
+        batches = _stack([_pad_rollouts(one_real, n), mixed, real])  # NORML-1, MWCNP, ORACLE
+        adapted = jax.vmap(lambda b: inner_update(nets, norml_cfg, meta_params, b, env.horizon))(batches)
+        offset = meta_params.offset if norml_cfg.use_offset and norml_cfg.variant != "dr" else None
+        offset_only = meta_params.policy if offset is None else jax.tree_util.tree_map(
+            jnp.add, meta_params.policy, offset)
+        policies = jax.tree_util.tree_map(lambda *xs: jnp.concatenate(xs), _stack([meta_params.policy]),
+                                          adapted, _stack([offset_only]))
+        keep = jax.tree_util.tree_map(lambda x: x[: self.eval_cfg.n_kept_imagined], imagined)
+        lengths = {"real": jnp.mean(jnp.sum(real.mask, -1)), "imagined": jnp.mean(jnp.sum(imagined.mask, -1))}
+        return policies, jax.tree_util.tree_map(lambda x: x[0], one_real), keep, lengths
 
-    returns, evaluated = jax.vmap(score)(policies)
-    returns = {method: returns[i] for i, method in enumerate(METHODS)}
-    evaluated = {m: jax.tree_util.tree_map(lambda x: x[i], evaluated) for i, m in enumerate(METHODS)}
-    return TaskEvaluation(returns, real, imagined, evaluated, lengths)
+    def evaluate_task(self, meta_params: MetaParams, cnp_model: CNPModel, task_params: PyTree,
+                      key: jax.Array) -> TaskEvaluation:
+        """Adapt by every method and score each with the same evaluation keys (one task, one seed)."""
+        adapt_key, eval_key = jax.random.split(key)
+        policies, real, imagined, lengths = self.adapt(meta_params, cnp_model, task_params, adapt_key)
+        nets = make_networks(self.env, self.norml_cfg)
+        eval_keys = jax.random.split(eval_key, self.eval_cfg.n_eval_rollouts)
 
+        def score(policy):
+            act = nets.act_fn(policy)
+            rollouts = jax.vmap(lambda k: real_rollout(self.env, task_params, act, k))(eval_keys)
+            return jnp.mean(episode_return(rollouts)), jax.tree_util.tree_map(lambda x: x[0], rollouts)
 
-def evaluate_tasks(
-    env: Environment,
-    norml_cfg: NormlConfig,
-    cnp: CNP,
-    meta_params: MetaParams,
-    cnp_model: CNPModel,
-    task_params: PyTree,
-    key: jax.Array,
-    eval_cfg: EvalConfig,
-    n_context_transitions: int | None = None,
-    mesh: Mesh | None = None,
-) -> TaskEvaluation:
-    """:func:`evaluate_task` over ``task_params [tasks]`` and ``eval_cfg.n_seeds`` seeds.
+        returns, evaluated = jax.vmap(score)(policies)
+        returns = {method: returns[i] for i, method in enumerate(METHODS)}
+        evaluated = {m: jax.tree_util.tree_map(lambda x: x[i], evaluated) for i, m in enumerate(METHODS)}
+        return TaskEvaluation(returns, real, imagined, evaluated, lengths)
 
-    Seed ``j`` of task ``i`` uses ``fold_in(fold_in(key, i), j)``. Leaves ``[tasks, seeds, ...]``.
-    With a ``mesh`` the task axis is sharded over its devices.
-    """
-    n_tasks = jax.tree_util.tree_leaves(task_params)[0].shape[0]
-    task_params = constrain(task_params, mesh)
+    def evaluate_tasks(self, meta_params: MetaParams, cnp_model: CNPModel, task_params: PyTree,
+                       key: jax.Array) -> TaskEvaluation:
+        """:meth:`evaluate_task` over ``task_params [tasks]`` and ``eval_cfg.n_seeds`` seeds.
 
-    def one(task_index, seed, params):
-        k = jax.random.fold_in(jax.random.fold_in(key, task_index), seed)
-        return evaluate_task(env, norml_cfg, cnp, meta_params, cnp_model, params, k, eval_cfg,
-                             n_context_transitions)
+        Seed ``j`` of task ``i`` uses ``fold_in(fold_in(key, i), j)``. Leaves ``[tasks, seeds, ...]``.
+        """
+        n_tasks = jax.tree_util.tree_leaves(task_params)[0].shape[0]
+        task_params = constrain(task_params, self.mesh)
 
-    seeds = jnp.arange(eval_cfg.n_seeds)
-    per_seed = lambda i, params: jax.vmap(lambda s: one(i, s, params))(seeds)
-    return constrain(jax.vmap(per_seed)(jnp.arange(n_tasks), task_params), mesh)
+        def one(task_index, seed, params):
+            k = jax.random.fold_in(jax.random.fold_in(key, task_index), seed)
+            return self.evaluate_task(meta_params, cnp_model, params, k)
+
+        seeds = jnp.arange(self.eval_cfg.n_seeds)
+        per_seed = lambda i, params: jax.vmap(lambda s: one(i, s, params))(seeds)
+        return constrain(jax.vmap(per_seed)(jnp.arange(n_tasks), task_params), self.mesh)

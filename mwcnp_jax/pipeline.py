@@ -28,7 +28,7 @@ import jax.numpy as jnp
 import numpy as np
 from tqdm.auto import tqdm
 
-from mwcnp_jax.adapt import EvalConfig, TaskEvaluation, evaluate_tasks
+from mwcnp_jax.adapt import EvalConfig, Evaluator, TaskEvaluation
 from mwcnp_jax.checkpoint import load_checkpoint, save_checkpoint
 from mwcnp_jax.cnp import CNP, CNPConfig, CNPTrainer, fit_normalizer, to_device_dataset
 from mwcnp_jax.data import DatasetWriter, load_dataset
@@ -315,8 +315,8 @@ def evaluate_stage(env: Environment, norml_cfg: NormlConfig, cnp_cfg: CNPConfig,
     keys = seed_keys(seeds, 2)
     results = {}
     for setting in tqdm(settings, desc="evaluate", unit="setting", dynamic_ncols=True):
-        evaluate = lambda m, c, k: evaluate_tasks(env, norml_cfg, cnp, m, c, targets, k, eval_cfg,
-                                                  setting.n_context_transitions, mesh)
+        evaluator = Evaluator(env, norml_cfg, cnp, eval_cfg, setting.n_context_transitions, mesh)
+        evaluate = lambda m, c, k: evaluator.evaluate_tasks(m, c, targets, k)
         results[setting.name] = to_host(
             jax.jit(seed_map(evaluate, len(seeds)))(meta_params, cnp_model, keys))
     return results

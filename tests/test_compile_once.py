@@ -4,7 +4,7 @@
 import jax
 import jax.numpy as jnp
 
-from mwcnp_jax.adapt import EvalConfig, evaluate_tasks
+from mwcnp_jax.adapt import EvalConfig, Evaluator
 from mwcnp_jax.cnp import CNP, CNPConfig, CNPTrainer, fit_normalizer, to_device_dataset
 
 
@@ -45,7 +45,7 @@ def test_cnp_chunk_and_evaluation_trace_once(point_env, tiny_norml, trained_stat
     eval_cfg = EvalConfig(n_adaptation_rollouts=3, n_eval_rollouts=2, n_seeds=1)
     targets = point_env.task_params(jnp.array([0, 500]))
     evaluate, count = counted(
-        lambda m, c, t, k: evaluate_tasks(point_env, tiny_norml, cnp, m, c, t, k, eval_cfg))
+        Evaluator(point_env, tiny_norml, cnp, eval_cfg).evaluate_tasks)
     evaluate = jax.jit(evaluate)
     for i in range(2):
         result = evaluate(state.params, cnp_state.model, targets, jax.random.PRNGKey(i))

@@ -16,7 +16,7 @@ import jax, jax.numpy as jnp, numpy as np
 from mwcnp_jax.envs.point import PointEnv
 from mwcnp_jax.norml import REFERENCE_CONFIGS, MetaTrainer
 from mwcnp_jax.cnp import CNP, CNPConfig, CNPTrainer, fit_normalizer, to_device_dataset
-from mwcnp_jax.adapt import EvalConfig, evaluate_tasks
+from mwcnp_jax.adapt import EvalConfig, Evaluator
 from mwcnp_jax.sharding import batch_mesh
 
 env = PointEnv()
@@ -45,7 +45,7 @@ out["cnp_loss_diff"] = abs(float(m1["loss"]) - float(m4["loss"]))
 
 targets = env.task_params(jnp.arange(0, 4000, 500))  # 8 target tasks
 eval_cfg = EvalConfig(n_adaptation_rollouts=3, n_eval_rollouts=2, n_seeds=1)
-run = lambda m: jax.jit(lambda p, c, t, k: evaluate_tasks(env, cfg, cnp, p, c, t, k, eval_cfg, None, m))
+run = lambda m: jax.jit(Evaluator(env, cfg, cnp, eval_cfg, None, m).evaluate_tasks)
 e1 = run(None)(b[0].params, s1.model, targets, jax.random.PRNGKey(4))
 e4 = run(mesh)(b[0].params, s1.model, targets, jax.random.PRNGKey(4))
 out["eval_shards"] = len(e4.returns["ORACLE"].addressable_shards)
