@@ -114,6 +114,12 @@ def write_record(out_dir: Path, name: str, record: dict, quick: bool) -> Path:
     return path
 
 
+def main(run: Callable[[bool, Path], Any], description: str) -> None:
+    """The command line of one benchmark module: ``--quick`` and ``--out``, then ``run``."""
+    args = parser(description).parse_args()
+    run(args.quick, args.out)
+
+
 def parser(description: str) -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(description=description)
     p.add_argument("--quick", action="store_true", help="smoke run: small sizes, few repeats")

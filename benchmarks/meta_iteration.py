@@ -366,10 +366,5 @@ def run(quick: bool = False, out=common.DEFAULT_OUT) -> dict:
     return record
 
 
-def main() -> None:
-    args = common.parser(__doc__.splitlines()[0]).parse_args()
-    run(args.quick, args.out)
-
-
 if __name__ == "__main__":
-    main()
+    common.main(run, __doc__.splitlines()[0])

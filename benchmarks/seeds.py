@@ -77,5 +77,4 @@ def run(quick: bool = False, out=common.DEFAULT_OUT) -> dict:
 
 
 if __name__ == "__main__":
-    args = common.parser(__doc__.splitlines()[0]).parse_args()
-    run(args.quick, args.out)
+    common.main(run, __doc__.splitlines()[0])

@@ -26,7 +26,7 @@ import jax.numpy as jnp
 from mwcnp_jax.cnp import CNP, CNPModel, ContextBatch
 from mwcnp_jax.envs.base import Environment, PyTree
 from mwcnp_jax.norml import MetaParams, NormlConfig, inner_update, make_networks
-from mwcnp_jax.rollout import Transition, episode_return, imagined_rollout, real_rollout
+from mwcnp_jax.rollout import Transition, episode_return, imagined_rollout, real_rollout, stack_trees
 from mwcnp_jax.sharding import Mesh, constrain
 
 METHODS = ("PRE", "NORML-1", "MWCNP", "ORACLE", "OFFSET")
@@ -79,10 +79,6 @@ def _pad_rollouts(rollouts: Transition, n: int) -> Transition:
     return jax.tree_util.tree_map(pad, rollouts)
 
 
-def _stack(trees: list) -> PyTree:
-    return jax.tree_util.tree_map(lambda *xs: jnp.stack(xs), *trees)
-
-
 @dataclasses.dataclass(frozen=True)
 class Evaluator:
     """Test-time adaptation and evaluation for one environment and config; pure, not jitted.
@@ -121,13 +117,14 @@ class Evaluator:
         )
         mixed = jax.tree_util.tree_map(lambda a, b: jnp.concatenate([a, b]), one_real, imagined)
 
-        batches = _stack([_pad_rollouts(one_real, n), mixed, real])  # NORML-1, MWCNP, ORACLE
+        batches = stack_trees([_pad_rollouts(one_real, n), mixed, real])  # NORML-1, MWCNP, ORACLE
         adapted = jax.vmap(lambda b: inner_update(nets, norml_cfg, meta_params, b, env.horizon))(batches)
         offset = meta_params.offset if norml_cfg.use_offset and norml_cfg.variant != "dr" else None
         offset_only = meta_params.policy if offset is None else jax.tree_util.tree_map(
             jnp.add, meta_params.policy, offset)
-        policies = jax.tree_util.tree_map(lambda *xs: jnp.concatenate(xs), _stack([meta_params.policy]),
-                                          adapted, _stack([offset_only]))
+        policies = jax.tree_util.tree_map(  # in the order of METHODS
+            lambda pre, adapted_, only: jnp.concatenate([pre[None], adapted_, only[None]]),
+            meta_params.policy, adapted, offset_only)
         keep = jax.tree_util.tree_map(lambda x: x[: self.eval_cfg.n_kept_imagined], imagined)
         lengths = {"real": jnp.mean(jnp.sum(real.mask, -1)), "imagined": jnp.mean(jnp.sum(imagined.mask, -1))}
         return policies, jax.tree_util.tree_map(lambda x: x[0], one_real), keep, lengths

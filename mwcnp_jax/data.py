@@ -25,7 +25,14 @@ from typing import NamedTuple
 
 import numpy as np
 
-from mwcnp_jax.io import FileFormatError, atomic_write_bytes, atomic_write_json, read_json, sha256_file
+from mwcnp_jax.io import (
+    FileFormatError,
+    atomic_write_bytes,
+    atomic_write_json,
+    read_json,
+    sha256_bytes,
+    sha256_file,
+)
 
 FORMAT = "mwcnp-offline-dataset"
 FORMAT_VERSION = 1
@@ -128,10 +135,11 @@ class DatasetWriter:
         name = f"shard_{self.n_shards:05d}.npz"
         buffer = io.BytesIO()
         np.savez(buffer, **shard)
-        atomic_write_bytes(self.root / name, buffer.getvalue())
+        payload = buffer.getvalue()
+        atomic_write_bytes(self.root / name, payload)
         self.meta["shards"].append({
             "file": name, "n_batches": int(shard["obs"].shape[0]),
-            "n_transitions": int(shard["mask"].sum()), "sha256": sha256_file(self.root / name),
+            "n_transitions": int(shard["mask"].sum()), "sha256": sha256_bytes(payload),
         })
         self.meta["n_batches"] += self.meta["shards"][-1]["n_batches"]
         self.meta["n_transitions"] += self.meta["shards"][-1]["n_transitions"]

@@ -36,6 +36,7 @@ from mwcnp_jax.envs.base import Environment
 from mwcnp_jax.io import atomic_write_json, atomic_write_text, read_json
 from mwcnp_jax import report
 from mwcnp_jax.norml import MetaTrainer, NormlConfig
+from mwcnp_jax.rollout import stack_trees
 from mwcnp_jax.sharding import batch_mesh, to_host
 
 log = logging.getLogger("mwcnp_jax")
@@ -50,7 +51,8 @@ class NumericalFaultError(RuntimeError):
 
 
 def _check_skipped(stage: str, metrics: dict, chunk: int) -> None:
-    skipped = int(np.sum(to_host(metrics["update_skipped"])))
+    """``metrics``: one chunk's host metrics, with an ``update_skipped`` flag per update."""
+    skipped = int(np.sum(metrics["update_skipped"]))
     total = int(np.size(metrics["update_skipped"]))
     if skipped:
         log.warning("%s chunk %d: %d of %d updates skipped for non-finite gradients", stage, chunk, skipped, total)
@@ -148,9 +150,9 @@ def _write_jsonl(path: Path, rows: list[dict]) -> None:
 
 
 def _chunk_summary(metrics: dict, chunk: int) -> dict:
-    host = to_host(metrics)
+    """Host metrics of one chunk -> their means (counts for flags)."""
     row = {"chunk": chunk}
-    for name, values in host.items():
+    for name, values in metrics.items():
         values = np.asarray(values)
         row[name] = int(values.sum()) if values.dtype == bool else float(values.mean())
     return row
@@ -218,8 +220,8 @@ def meta_train_stage(env: Environment, norml_cfg: NormlConfig, out: Path, seeds:
                desc="meta-train", unit="it", dynamic_ncols=True)
     for chunk in range(done_chunks, n_chunks):
         state, metrics, batch_log = run_chunk(state, fold_all(root_keys, chunk + 1))
+        metrics, batch_log = to_host((metrics, batch_log))  # log leaves [seeds, iterations, tasks, ...]
         _check_skipped("meta-train", metrics, chunk)
-        batch_log = to_host(batch_log)  # leaves [seeds, iterations, tasks, ...]
         first = chunk * chunk_iterations
         for i, writer in enumerate(writers):
             _append_log(writer, env, jax.tree_util.tree_map(lambda x: x[i], batch_log), first)
@@ -248,10 +250,6 @@ def _append_log(writer: DatasetWriter, env: Environment, batch_log, first_iterat
                   iteration=iterations.astype(np.int32), task_descriptor=descriptors)
 
 
-def _stack(trees: list):
-    return jax.tree_util.tree_map(lambda *xs: jnp.stack(xs), *trees)
-
-
 def _load_cnp_data(env: Environment, cnp_cfg: CNPConfig, root: Path):
     """A dataset folder -> (normaliser, training DeviceDataset, validation DeviceDataset)."""
     dataset = load_dataset(root, env_name=env.name, obs_dim=env.obs_dim, act_dim=env.act_dim)
@@ -264,7 +262,7 @@ def _load_cnp_data(env: Environment, cnp_cfg: CNPConfig, root: Path):
 def cnp_stage(env: Environment, cnp_cfg: CNPConfig, out: Path, seeds: tuple[int, ...], mesh=None):
     """Train one CNP per seed offline from that seed's dataset -> CNP models ``[seeds]``."""
     n_seeds = len(seeds)
-    normalizers, train_data, val_data = map(_stack, zip(*(
+    normalizers, train_data, val_data = map(stack_trees, zip(*(
         _load_cnp_data(env, cnp_cfg, dataset_dir(out, seeds, i)) for i in range(n_seeds))))
     trainer = CNPTrainer(CNP(env.obs_dim, env.act_dim, cnp_cfg), mesh)
     root_keys = seed_keys(seeds, 1)
@@ -290,6 +288,7 @@ def cnp_stage(env: Environment, cnp_cfg: CNPConfig, out: Path, seeds: tuple[int,
                desc="cnp", unit="step", dynamic_ncols=True)
     for chunk in range(done_chunks, n_chunks):
         state, metrics = run_chunk(state, fold_all(root_keys, chunk + 1), train_data)
+        metrics = to_host(metrics)
         _check_skipped("cnp", metrics, chunk)
         row = _chunk_summary(metrics, chunk)
         row.update(step=int(np.max(to_host(state.step))), **validation_row(state.model))

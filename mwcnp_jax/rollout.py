@@ -29,6 +29,11 @@ class Transition(NamedTuple):
     mask: jax.Array  # [T] bool: the step happened (no termination before it)
 
 
+def stack_trees(trees: list) -> PyTree:
+    """Stack same-structured pytrees on a new leading axis."""
+    return jax.tree_util.tree_map(lambda *xs: jnp.stack(xs), *trees)
+
+
 def _select(keep_new: jax.Array, new: PyTree, old: PyTree) -> PyTree:
     return jax.tree_util.tree_map(lambda n, o: jnp.where(keep_new, n, o), new, old)
 
