@@ -6,14 +6,15 @@ Each task in a batch has 64 context and 64 target transitions (``min_context = m
 3 x 128 + 128 latent, decoder 2 x 128). A transition here is one context or target tuple
 (128 per task per step).
 
-At the largest batch the library step is compared with variants defined here (same parameters,
-same batches, same Adam update; the library's ``cnp.py`` is untouched):
+At the largest batch the library step (its decoder's first layers split, see below; float32 or
+``CNPConfig(compute_dtype="bfloat16")``) is compared with variants defined here (same
+parameters, same batches, same Adam update):
 
-* ``matmul precision float32 / bfloat16``: the library step traced under
-  ``jax.default_matmul_precision``;
-* ``split decoder``: the decoder's first layer applied as ``x W_x + (r W_r)`` with the latent
-  product computed once per task, instead of broadcasting the latent to every target and
-  concatenating (the same function, 128 fewer input columns per target);
+* ``matmul precision float32``: the library step traced under ``jax.default_matmul_precision``;
+* ``concatenated latent`` (the library before the split, written out) against ``split``: the
+  decoder's first layer applied as ``x W_x + (r W_r)`` with the latent product computed once per
+  task, instead of broadcasting the latent to every target and concatenating (the same function,
+  128 fewer input columns per target; ``networks.ConcatDense`` does this in the library);
 * ``packed gather``: obs, action and next obs stored as one ``[.., 2 obs + act]`` array so a batch
   is 2 gathers instead of 6;
 * ``bf16``: matmul inputs and activations in bfloat16 (parameters, latent mean, loss and Adam in
@@ -60,9 +61,9 @@ def synthetic(obs_dim: int, act_dim: int, n_batches: int = 512, per_batch: int =
     return fit_normalizer(obs, action, next_obs, mask), to_device_dataset(obs, action, next_obs, mask)
 
 
-def cnp_config(batch_tasks: int) -> CNPConfig:
+def cnp_config(batch_tasks: int, compute_dtype: str = "float32") -> CNPConfig:
     return CNPConfig(batch_tasks=batch_tasks, min_context=N_CONTEXT, max_context=N_CONTEXT,
-                     n_targets=N_TARGET)
+                     n_targets=N_TARGET, compute_dtype=compute_dtype)
 
 
 # ---------------------------------------------------------------- variants (benchmark-only)
@@ -253,23 +254,30 @@ def traffic_and_flops(batch_tasks: int, obs_dim: int, act_dim: int, cfg: CNPConf
 # ---------------------------------------------------------------- the benchmark
 
 
-def time_library(obs_dim, act_dim, batch_tasks, repeats, precision=None):
+def time_library(obs_dim, act_dim, batch_tasks, repeats, precision=None, compute_dtype="float32"):
+    """Time the library's jitted step; records ``|loss - float32 library loss|`` on one batch."""
     normalizer, data = synthetic(obs_dim, act_dim)
-    trainer = CNPTrainer(CNP(obs_dim, act_dim, cnp_config(batch_tasks)))
+    trainer = CNPTrainer(CNP(obs_dim, act_dim, cnp_config(batch_tasks, compute_dtype)))
     if precision is None:
         step = jax.jit(trainer.step)
     else:
         def step(state, key, data, _f=jax.jit(trainer.step)):
             with jax.default_matmul_precision(precision):
                 return _f(state, key, data)
-    holder = {"state": trainer.init(jax.random.PRNGKey(0), normalizer), "i": 0}
+    state0 = trainer.init(jax.random.PRNGKey(0), normalizer)
+    f32_trainer = CNPTrainer(CNP(obs_dim, act_dim, cnp_config(batch_tasks)))
+    _, m_ref = jax.jit(f32_trainer.step)(state0, jax.random.PRNGKey(123), data)
+    _, m_own = step(state0, jax.random.PRNGKey(123), data)
+    holder = {"state": state0, "i": 0}
 
     def once():
         holder["i"] += 1
         holder["state"], metrics = step(holder["state"], jax.random.PRNGKey(holder["i"]), data)
         return holder["state"], metrics
 
-    return common.time_call(once, repeats, warmup=2)
+    t = common.time_call(once, repeats, warmup=2)
+    t["loss_abs_diff_vs_library"] = abs(float(m_ref["loss"]) - float(m_own["loss"]))
+    return t
 
 
 def time_variant(obs_dim, act_dim, batch_tasks, repeats, dtype, split, packed):
@@ -311,7 +319,7 @@ def run(quick: bool = False, out=common.DEFAULT_OUT) -> dict:
             reps = repeats if (gpu or b <= 1024) else 3
             t = time_library(obs_dim, act_dim, b, reps)
             rate = b * (N_CONTEXT + N_TARGET) / t["median_s"]
-            floor = traffic_and_flops(b, obs_dim, act_dim, cnp_config(b))
+            floor = traffic_and_flops(b, obs_dim, act_dim, cnp_config(b), split=True)
             record["sweep"].append({"dims": env_name, "obs_dim": obs_dim, "act_dim": act_dim,
                                     "batch_tasks": b, "timing": t, "transitions_per_s": rate,
                                     "floor": floor})
@@ -326,20 +334,21 @@ def run(quick: bool = False, out=common.DEFAULT_OUT) -> dict:
     b = sizes[-1] if gpu else (64 if quick else 256)
     obs_dim, act_dim = DIMS["walker"]
     reps = 3 if quick else (20 if gpu else 3)
-    variants = [("library CNPTrainer.step", lambda: time_library(obs_dim, act_dim, b, reps), False, 4),
+    variants = [("library CNPTrainer.step (split, f32)",
+                 lambda: time_library(obs_dim, act_dim, b, reps), True, 4),
+                ("library, compute_dtype=bfloat16",
+                 lambda: time_library(obs_dim, act_dim, b, reps, compute_dtype="bfloat16"), True, 2),
                 ("library, matmul precision float32",
-                 lambda: time_library(obs_dim, act_dim, b, reps, "float32"), False, 4),
-                ("library, matmul precision bfloat16",
-                 lambda: time_library(obs_dim, act_dim, b, reps, "bfloat16"), False, 4),
-                ("written out here, no change (f32)",
+                 lambda: time_library(obs_dim, act_dim, b, reps, "float32"), True, 4),
+                ("written out, concatenated latent (f32)",
                  lambda: time_variant(obs_dim, act_dim, b, reps, jnp.float32, False, False), False, 4),
-                ("split decoder (f32)",
+                ("written out, split (f32)",
                  lambda: time_variant(obs_dim, act_dim, b, reps, jnp.float32, True, False), True, 4),
-                ("split decoder + packed gather (f32)",
+                ("written out, split + packed gather (f32)",
                  lambda: time_variant(obs_dim, act_dim, b, reps, jnp.float32, True, True), True, 4),
-                ("bf16 activations",
+                ("written out, concatenated latent, bf16",
                  lambda: time_variant(obs_dim, act_dim, b, reps, jnp.bfloat16, False, False), False, 2),
-                ("split + packed + bf16 activations",
+                ("written out, split + packed + bf16",
                  lambda: time_variant(obs_dim, act_dim, b, reps, jnp.bfloat16, True, True), True, 2)]
     if not gpu:  # bf16 matmuls are emulated on this CPU: not informative, and slow
         variants = [v for v in variants if "bf16" not in v[0] and "bfloat16" not in v[0]]

@@ -22,16 +22,24 @@ from mwcnp_jax.envs.point import PointEnv
 from mwcnp_jax.norml import REFERENCE_CONFIGS, MetaTrainer
 
 
+def _per_seed(states, keys) -> list[tuple]:
+    """Each seed's own (state, key), sliced and on the device before any timing, as N separate
+    runs would start from their own state."""
+    n_seeds = keys.shape[0]
+    pairs = [(jax.tree_util.tree_map(lambda x: x[i], states), keys[i]) for i in range(n_seeds)]
+    return common.block(pairs)
+
+
 def _meta(n_seeds: int, n_iterations: int, repeats: int) -> dict:
     trainer = MetaTrainer(PointEnv(), REFERENCE_CONFIGS["point_norml"])
     keys = jax.random.split(jax.random.PRNGKey(0), n_seeds)
     states = jax.vmap(trainer.init)(keys)
     together = jax.jit(jax.vmap(lambda s, k: trainer.run(s, k, n_iterations)))
     single = jax.jit(lambda s, k: trainer.run(s, k, n_iterations))
-    one = lambda i: jax.tree_util.tree_map(lambda x: x[i], states)
+    separate_args = _per_seed(states, keys)
     return {
         "together": common.time_call(lambda: together(states, keys), repeats),
-        "separate": common.time_call(lambda: [single(one(i), keys[i]) for i in range(n_seeds)], repeats),
+        "separate": common.time_call(lambda: [single(s, k) for s, k in separate_args], repeats),
     }
 
 
@@ -49,10 +57,10 @@ def _cnp(n_seeds: int, n_steps: int, repeats: int) -> dict:
     stacked = jax.tree_util.tree_map(lambda x: jnp.stack([x] * n_seeds), data)
     together = jax.jit(jax.vmap(lambda s, k, d: trainer.run(s, k, d, n_steps)))
     single = jax.jit(lambda s, k: trainer.run(s, k, data, n_steps))
-    one = lambda i: jax.tree_util.tree_map(lambda x: x[i], states)
+    separate_args = _per_seed(states, keys)
     return {
         "together": common.time_call(lambda: together(states, keys, stacked), repeats),
-        "separate": common.time_call(lambda: [single(one(i), keys[i]) for i in range(n_seeds)], repeats),
+        "separate": common.time_call(lambda: [single(s, k) for s, k in separate_args], repeats),
     }
 
 
@@ -68,6 +76,7 @@ def run(quick: bool = False, out=common.DEFAULT_OUT) -> dict:
                             "speedup": separate / together})
             rows.append([stage, n_seeds, work, common.fmt_s(together), common.fmt_s(separate),
                          f"{separate / together:.2f}x"])
+            print(f"[seeds] {' | '.join(map(str, rows[-1]))}", flush=True)
     table = common.print_table(
         "N seeds together (one vmap) vs N separate runs",
         ["stage", "seeds", "iterations / steps", "together", "separate", "speed-up"], rows)

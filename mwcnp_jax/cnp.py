@@ -17,7 +17,7 @@ cart-pole angle.
 from __future__ import annotations
 
 import dataclasses
-from typing import NamedTuple
+from typing import Literal, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -27,6 +27,9 @@ from flax import struct
 
 from mwcnp_jax.networks import CNPDecoder, CNPEncoder, gaussian_log_prob
 from mwcnp_jax.sharding import Mesh, constrain
+
+
+COMPUTE_DTYPES = {"float32": jnp.float32, "bfloat16": jnp.bfloat16}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -48,6 +51,8 @@ class CNPConfig:
     validation_batches: int = 8
     termination_weight: float = 1.0
     termination_threshold: float = 0.5
+    # The networks' computation dtype; parameters, the latent mean, the loss and Adam stay float32.
+    compute_dtype: Literal["float32", "bfloat16"] = "float32"
 
     def __post_init__(self):
         for name in ("batch_tasks", "min_context", "max_context", "n_targets", "n_steps",
@@ -58,6 +63,8 @@ class CNPConfig:
             raise ValueError(
                 f"cnp.min_context={self.min_context} exceeds cnp.max_context={self.max_context}"
             )
+        if self.compute_dtype not in COMPUTE_DTYPES:
+            raise ValueError(f"cnp.compute_dtype must be one of {sorted(COMPUTE_DTYPES)}, got {self.compute_dtype!r}")
         if not 0.0 < self.validation_fraction < 1.0:
             raise ValueError(f"cnp.validation_fraction must be in (0, 1), got {self.validation_fraction}")
 
@@ -128,11 +135,15 @@ class CNP:
 
     @property
     def encoder(self) -> CNPEncoder:
-        return CNPEncoder(self.cfg.encoder_hidden, self.cfg.latent_dim)
+        return CNPEncoder(self.cfg.encoder_hidden, self.cfg.latent_dim, self._dtype)
 
     @property
     def decoder(self) -> CNPDecoder:
-        return CNPDecoder(self.obs_dim, self.cfg.decoder_hidden)
+        return CNPDecoder(self.obs_dim, self.cfg.decoder_hidden, self._dtype)
+
+    @property
+    def _dtype(self):
+        return COMPUTE_DTYPES[self.cfg.compute_dtype]
 
     def init(self, key: jax.Array, normalizer: Normalizer) -> CNPModel:
         enc_key, dec_key = jax.random.split(key)
@@ -151,14 +162,15 @@ class CNP:
         norm = model.normalizer
         obs, action = self._inputs(norm, context.obs, context.action)
         delta = (context.next_obs - context.obs - norm.delta_mean) / norm.delta_std
-        codes = self.encoder.apply(model.net["encoder"], obs, action, delta)
+        codes = self.encoder.apply(model.net["encoder"], obs, action, delta).astype(jnp.float32)
         weights = context.mask.astype(codes.dtype)[..., None]
         return jnp.sum(codes * weights, axis=-2) / jnp.maximum(jnp.sum(weights, axis=-2), 1.0)
 
     def _standardised_prediction(self, model: CNPModel, latent, obs, action):
+        """``latent [..., latent_dim]`` broadcasts against ``obs [..., obs_dim]``'s leading axes."""
         x_obs, x_action = self._inputs(model.normalizer, obs, action)
-        latent = jnp.broadcast_to(latent, (*obs.shape[:-1], latent.shape[-1]))
-        mu, sigma_raw, done_logit = self.decoder.apply(model.net["decoder"], x_obs, x_action, latent)
+        outputs = self.decoder.apply(model.net["decoder"], x_obs, x_action, latent)
+        mu, sigma_raw, done_logit = (x.astype(jnp.float32) for x in outputs)
         return mu, jax.nn.softplus(sigma_raw) + self.cfg.min_sigma, done_logit
 
     def predict(self, model: CNPModel, latent: jax.Array, obs: jax.Array, action: jax.Array):

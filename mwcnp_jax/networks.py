@@ -6,7 +6,7 @@ Pure helpers below the modules turn parameter pytrees into log-probabilities and
 from __future__ import annotations
 
 import math
-from typing import Callable, Sequence
+from typing import Any, Callable, Sequence
 
 import flax.linen as nn
 import jax
@@ -19,20 +19,54 @@ ACTIVATIONS: dict[str, Callable[[jax.Array], jax.Array]] = {
 }
 
 
+class ConcatDense(nn.Module):
+    """``concat(parts, -1) @ kernel + bias`` computed as ``sum_i parts[i] @ kernel[rows_i] + bias``.
+
+    The same function and parameters as ``nn.Dense`` on the concatenation, but a part with fewer
+    leading axes (a task latent ``[latent_dim]`` beside targets ``[n, d]``) is multiplied once and
+    broadcast instead of being copied to every row first. Parts broadcast like numpy arrays.
+    """
+
+    features: int
+    kernel_init: Callable = nn.initializers.lecun_normal()
+    dtype: Any = None
+
+    @nn.compact
+    def __call__(self, parts: Sequence[jax.Array]) -> jax.Array:
+        widths = [p.shape[-1] for p in parts]
+        kernel = self.param("kernel", self.kernel_init, (sum(widths), self.features), jnp.float32)
+        bias = self.param("bias", nn.initializers.zeros_init(), (self.features,), jnp.float32)
+        dtype = self.dtype or jnp.result_type(*parts, jnp.float32)
+        out, row = bias.astype(dtype), 0
+        for part, width in zip(parts, widths):
+            out = out + jnp.dot(part.astype(dtype), kernel[row: row + width].astype(dtype))
+            row += width
+        return out
+
+
 class MLP(nn.Module):
-    """Dense layers with ``activation`` between them and a linear output of ``out_dim``."""
+    """Dense layers with ``activation`` between them and a linear output of ``out_dim``.
+
+    ``x`` is an array or a sequence of parts read as their concatenation (see
+    :class:`ConcatDense`). ``dtype`` is the computation dtype (parameters stay float32).
+    """
 
     hidden: Sequence[int]
     out_dim: int
     activation: str = "tanh"
     kernel_init: Callable = nn.initializers.lecun_normal()
+    dtype: Any = None
 
     @nn.compact
-    def __call__(self, x: jax.Array) -> jax.Array:
+    def __call__(self, x: jax.Array | Sequence[jax.Array]) -> jax.Array:
         act = ACTIVATIONS[self.activation]
-        for width in self.hidden:
-            x = act(nn.Dense(width, kernel_init=self.kernel_init)(x))
-        return nn.Dense(self.out_dim, kernel_init=self.kernel_init)(x)
+        widths = (*self.hidden, self.out_dim)
+        parts = (x,) if isinstance(x, jax.Array) else tuple(x)
+        x = ConcatDense(widths[0], self.kernel_init, self.dtype, name="Dense_0")(parts)
+        for i, width in enumerate(widths[1:], start=1):
+            dense = nn.Dense(width, kernel_init=self.kernel_init, dtype=self.dtype, name=f"Dense_{i}")
+            x = dense(act(x))
+        return x
 
 
 # NoRML's policy and advantage weights: truncated normal (std 0.1), zero biases.
@@ -72,34 +106,37 @@ class PseudoAdvantage(nn.Module):
 
 
 class CNPEncoder(nn.Module):
-    """CNP encoder ``g(s, a, s') -> r [latent_dim]`` (ReLU MLP)."""
+    """CNP encoder ``g(s, a, s') -> r [latent_dim]`` (ReLU MLP, computed in ``dtype``)."""
 
     hidden: Sequence[int] = (128, 128, 128)
     latent_dim: int = 128
+    dtype: Any = None
 
     @nn.compact
     def __call__(self, obs, action, next_obs) -> jax.Array:
         x = jnp.concatenate([obs, action, next_obs], axis=-1)
-        return MLP(self.hidden, self.latent_dim, "relu")(x)
+        return MLP(self.hidden, self.latent_dim, "relu", dtype=self.dtype)(x)
 
 
 class CNPDecoder(nn.Module):
     """CNP decoder ``f([s, a] ++ r) -> (mu, sigma_raw [obs_dim], termination_logit [])``.
 
     The termination logit comes from a second MLP that also reads the predicted mean ``mu``:
-    whether an episode ends is a function of the next state.
+    whether an episode ends is a function of the next state. The latent ``r`` may have fewer
+    leading axes than ``obs`` (one latent for many queries): the first layers multiply it once.
     """
 
     obs_dim: int
     hidden: Sequence[int] = (128, 128)
+    dtype: Any = None
 
     @nn.compact
     def __call__(self, obs, action, latent) -> tuple[jax.Array, jax.Array, jax.Array]:
-        x = jnp.concatenate([obs, action, latent], axis=-1)
-        out = MLP(self.hidden, 2 * self.obs_dim, "relu")(x)
+        query = jnp.concatenate([obs, action], axis=-1)
+        out = MLP(self.hidden, 2 * self.obs_dim, "relu", dtype=self.dtype)((query, latent))
         mu, sigma_raw = out[..., : self.obs_dim], out[..., self.obs_dim :]
-        head_input = jnp.concatenate([x, jax.lax.stop_gradient(mu)], axis=-1)
-        done_logit = MLP(self.hidden, 1, "relu")(head_input)[..., 0]
+        head = MLP(self.hidden, 1, "relu", dtype=self.dtype)
+        done_logit = head((query, latent, jax.lax.stop_gradient(mu)))[..., 0]
         return mu, sigma_raw, done_logit
 
 

@@ -5,7 +5,11 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from mwcnp_jax.cnp import CNP, CNPConfig, CNPTrainer, ContextBatch, fit_normalizer, to_device_dataset
+import flax.linen as nn
+
+from mwcnp_jax.cnp import (CNP, CNPConfig, CNPTrainer, ContextBatch, fit_normalizer, sample_batch,
+                           to_device_dataset)
+from mwcnp_jax.networks import ConcatDense, CNPDecoder
 
 CFG = CNPConfig(encoder_hidden=(64, 64), latent_dim=32, decoder_hidden=(64,), batch_tasks=16,
                 max_context=10, n_targets=16, learning_rate=3e-3)
@@ -52,3 +56,47 @@ def test_config_validation():
         dataclasses.replace(CFG, min_context=5, max_context=2)
     with pytest.raises(ValueError, match="batch_tasks must be positive"):
         dataclasses.replace(CFG, batch_tasks=-1)
+    with pytest.raises(ValueError, match="compute_dtype must be one of"):
+        dataclasses.replace(CFG, compute_dtype="float16")
+
+
+def test_concat_dense_is_dense_on_the_concatenation():
+    targets = jax.random.normal(jax.random.PRNGKey(0), (5, 3))
+    latent = jax.random.normal(jax.random.PRNGKey(1), (4,))
+    split = ConcatDense(7)
+    params = split.init(jax.random.PRNGKey(2), (targets, latent))
+    dense_params = nn.Dense(7).init(jax.random.PRNGKey(2), jnp.zeros(7))
+    assert jax.tree_util.tree_structure(params) == jax.tree_util.tree_structure(dense_params)
+    np.testing.assert_array_equal(params["params"]["kernel"], dense_params["params"]["kernel"])
+    concatenated = jnp.concatenate([targets, jnp.broadcast_to(latent, (5, 4))], -1)
+    np.testing.assert_allclose(split.apply(params, (targets, latent)),
+                               nn.Dense(7).apply(params, concatenated), rtol=1e-5, atol=1e-6)
+
+
+def test_decoder_reads_one_latent_for_many_queries():
+    decoder = CNPDecoder(obs_dim=2, hidden=(16,))
+    obs, action = jnp.ones((6, 2)), jnp.full((6, 2), 0.5)
+    latent = jax.random.normal(jax.random.PRNGKey(0), (8,))
+    params = decoder.init(jax.random.PRNGKey(1), obs, action, latent)
+    once = decoder.apply(params, obs, action, latent)
+    copied = decoder.apply(params, obs, action, jnp.broadcast_to(latent, (6, 8)))
+    for a, b in zip(once, copied):
+        assert a.shape == b.shape
+        np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-6)
+
+
+def test_bfloat16_compute_keeps_float32_parameters_and_losses(cnp_data):
+    normalizer, train, _ = cnp_data
+    f32, bf16 = CNP(2, 2, CFG), CNP(2, 2, dataclasses.replace(CFG, compute_dtype="bfloat16"))
+    model = f32.init(jax.random.PRNGKey(0), normalizer)
+    assert jax.tree_util.tree_structure(bf16.init(jax.random.PRNGKey(0), normalizer)) == \
+        jax.tree_util.tree_structure(model)
+    batch = sample_batch(jax.random.PRNGKey(3), train, CFG)
+    (nll32, bce32), (nll16, bce16) = f32.losses(model, batch), bf16.losses(model, batch)
+    assert nll16.dtype == bce16.dtype == jnp.float32
+    raw = bf16.decoder.apply(model.net["decoder"], batch.target.obs, batch.target.action, jnp.zeros(CFG.latent_dim))
+    assert raw[0].dtype == jnp.bfloat16
+    assert float(nll16) != float(nll32)
+    np.testing.assert_allclose([nll16, bce16], [nll32, bce32], rtol=0.05)
+    grads = jax.grad(bf16.loss)(model, batch)
+    assert all(g.dtype == jnp.float32 for g in jax.tree_util.tree_leaves(grads.net))
