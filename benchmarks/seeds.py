@@ -65,22 +65,29 @@ def _cnp(n_seeds: int, n_steps: int, repeats: int) -> dict:
 
 
 def run(quick: bool = False, out=common.DEFAULT_OUT) -> dict:
+    """Measure every (stage, N); the record is rewritten after each, so a cut-off run keeps its
+    rows. The largest N of each stage is measured right after N = 1."""
     seed_counts = (1, 2, 4) if quick else (1, 2, 4, 8)
     n_iterations, n_steps, repeats = (5, 50, 2) if quick else (20, 200, 3)
-    rows, records = [], []
-    for stage, measure, work in (("meta-train", _meta, n_iterations), ("cnp", _cnp, n_steps)):
-        for n_seeds in seed_counts:
+    order = (seed_counts[0], seed_counts[-1], *seed_counts[1:-1])
+    stages = (("meta-train", _meta, n_iterations), ("cnp", _cnp, n_steps))
+    records = []
+    for n_seeds in order:
+        for stage, measure, work in stages:
             timing = measure(n_seeds, work, repeats)
             together, separate = timing["together"]["median_s"], timing["separate"]["median_s"]
             records.append({"stage": stage, "n_seeds": n_seeds, "work": work, **timing,
                             "speedup": separate / together})
-            rows.append([stage, n_seeds, work, common.fmt_s(together), common.fmt_s(separate),
-                         f"{separate / together:.2f}x"])
-            print(f"[seeds] {' | '.join(map(str, rows[-1]))}", flush=True)
+            print(f"[seeds] {stage}, {n_seeds} seeds: together {common.fmt_s(together)}, "
+                  f"separate {common.fmt_s(separate)}", flush=True)
+            common.write_record(out, "seeds", {"rows": records, "complete": False}, quick)
+    records.sort(key=lambda r: ([s[0] for s in stages].index(r["stage"]), r["n_seeds"]))
+    rows = [[r["stage"], r["n_seeds"], r["work"], common.fmt_s(r["together"]["median_s"]),
+             common.fmt_s(r["separate"]["median_s"]), f"{r['speedup']:.2f}x"] for r in records]
     table = common.print_table(
         "N seeds together (one vmap) vs N separate runs",
         ["stage", "seeds", "iterations / steps", "together", "separate", "speed-up"], rows)
-    record = {"rows": records, "table": table}
+    record = {"rows": records, "complete": True, "table": table}
     common.write_record(out, "seeds", record, quick)
     return record
 
