@@ -17,6 +17,10 @@ Parity is checked two ways (MJX runs in float32, native MuJoCo in float64):
 from __future__ import annotations
 
 import itertools
+import os
+import subprocess
+import sys
+from pathlib import Path
 
 import jax
 import jax.numpy as jnp
@@ -266,3 +270,23 @@ def test_corner_params_cover_all_bounds():
     assert corners.body_mass.shape == (16, 8)
     np.testing.assert_allclose(corners.body_mass[0], 1.5**-3, rtol=1e-6)
     np.testing.assert_allclose(corners.dof_damping[-1], 1.3**3, rtol=1e-6)
+
+
+NOMINAL_UNDER_PMAP = """
+import jax, jax.numpy as jnp, numpy as np
+from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
+from mwcnp_jax.envs.walker import WalkerEnv
+env = WalkerEnv(backend="mjx")
+jax.pmap(lambda x: (env.nominal(), x)[1], axis_name="i")(jnp.zeros(2))  # first call under pmap
+model, _ = env.nominal()
+x = jax.device_put(jnp.ones(2), NamedSharding(Mesh(np.array(jax.devices()), ("j",)), P("j")))
+print(jax.jit(lambda x: model.opt.timestep * x + model.stat.meanmass)(x))
+"""
+
+
+def test_nominal_model_first_built_under_pmap_works_with_another_mesh():
+    env = dict(os.environ, PYTHONPATH=str(Path(__file__).resolve().parents[1]),
+               XLA_FLAGS="--xla_force_host_platform_device_count=2")
+    result = subprocess.run([sys.executable, "-c", NOMINAL_UNDER_PMAP], capture_output=True,
+                            text=True, env=env, timeout=300)
+    assert result.returncode == 0, result.stderr[-2000:]

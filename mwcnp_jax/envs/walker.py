@@ -63,6 +63,7 @@ curvature of ``x(t)`` within 16 ms, and up to the +-10 clipping of the observed 
 from __future__ import annotations
 
 import dataclasses
+import concurrent.futures
 import functools
 import os
 
@@ -125,11 +126,19 @@ def load_mj_model(
 
 @functools.lru_cache(maxsize=None)
 def _nominal(timestep: float, iterations: int, ls_iterations: int, eulerdamp: bool):
-    """(mjx.Model, template mjx.Data) of the nominal model, built once per solver config."""
-    mj_model = load_mj_model(timestep, iterations, ls_iterations, eulerdamp)
-    with jax.ensure_compile_time_eval():  # concrete arrays even when first called under jit
+    """(mjx.Model, template mjx.Data) of the nominal model, built once per solver config.
+
+    Built on a fresh thread: JAX's trace and mesh contexts are per thread, so a first call from
+    inside ``jit`` or ``pmap`` still caches plain concrete arrays (under ``pmap`` they would
+    otherwise carry its manual mesh and clash with other meshes in later programs).
+    """
+    def build():
+        mj_model = load_mj_model(timestep, iterations, ls_iterations, eulerdamp)
         model = mjx.put_model(mj_model, impl="jax")
         return model, mjx.make_data(model)
+
+    with concurrent.futures.ThreadPoolExecutor(max_workers=1) as pool:
+        return pool.submit(build).result()
 
 
 @functools.lru_cache(maxsize=None)

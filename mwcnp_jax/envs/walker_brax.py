@@ -86,13 +86,8 @@ class BraxWalker(Env):
 
     def __init__(self, walker: WalkerEnv | None = None, task_id: int | None = None):
         self.walker = WalkerEnv() if walker is None else walker
-        # Build (and cache) the nominal MJX model now, outside any trace. ``WalkerEnv.nominal``
-        # is an lru_cache filled under ``jax.ensure_compile_time_eval``; if its first call
-        # happens inside ``jax.pmap`` (brax's trainers pmap ``reset`` first), a few scalar
-        # leaves (``opt.timestep``, ``opt.tolerance``, ``stat.meanmass``, ...) keep the pmap's
-        # manual abstract mesh in their aval, and a later plain ``jit`` that mixes them with
-        # arrays sharded over a differently named mesh fails with "Mesh for all inputs should
-        # be equal" (e.g. PPO's evaluator when the replication shim's mesh axis is not "i").
+        # Build (and cache) the nominal MJX model now, outside any trace (``WalkerEnv.nominal``
+        # builds it on a fresh thread anyway, so a first call under brax's ``pmap`` is safe too).
         self.walker.nominal()
         if task_id is None:
             self.sys = nominal_params()
