@@ -69,15 +69,23 @@ def parse_config(presets: dict[str, Config], argv: Sequence[str] | None, prog: s
 
 
 def _first_error_line(tyro_message: str) -> str:
-    """tyro's boxed usage error (unicode or ASCII box) as one line: ``title: first line``."""
+    """tyro's boxed usage error (unicode or ASCII box) as one line: ``title: message``, the
+    message being the box's first paragraph (wrapped lines joined)."""
     edges = "│|╭╰╮╯+ "
     lines = [line.strip().strip(edges) for line in tyro_message.splitlines()]
-    lines = [line for line in lines if line.strip("─-= ")]
+    is_rule = lambda line: not line.strip("─-= ")
+    lines = [line for line in lines if line]
+    while lines and is_rule(lines[0]):
+        lines.pop(0)
     if not lines:
         return "invalid command line"
-    title = lines[0].strip("─- ")
-    body = lines[1].strip() if len(lines) > 1 else ""
-    return body if body.startswith(title) or not title else f"{title}: {body}" if body else title
+    title, body = lines[0].strip("─- "), []
+    for line in lines[1:]:
+        if is_rule(line):
+            break
+        body.append(line.strip())
+    message = " ".join(body)
+    return message if message.startswith(title) or not title else f"{title}: {message}" if message else title
 
 
 def fail(message: str, status: int = 1):

@@ -39,6 +39,7 @@ CASES = [
     (point.main, [*QUICK, "--norml.log-rollouts-per-phase", "50"], "log_rollouts_per_phase must be in"),
     (point.main, [*QUICK, "--meta-chunk-iterations", "0"], "meta_chunk_iterations must be positive"),
     (point.main, [*QUICK, "--prng-impl", "mt19937"], "unknown PRNG implementation"),
+    (point.main, [*QUICK, "--cnp.compute-dtype", "float16"], "Expected one of ('float32', 'bfloat16')"),
     (point.main, [*QUICK, "--cnp.max-context", "1000"], "cnp.max_context=1000 exceeds the 100 transitions"),
     (point.main, [*QUICK, "--norml.n-iterations", "150"], "not a multiple of meta_chunk_iterations"),
     (point.main, [*QUICK, "--cnp.n-steps", "700"], "not a multiple of cnp.steps_per_chunk"),
