@@ -81,9 +81,10 @@ def _first_error_line(tyro_message: str) -> str:
         return "invalid command line"
     title, body = lines[0].strip("─- "), []
     for line in lines[1:]:
-        if is_rule(line):
+        if is_rule(line) and body:
             break
-        body.append(line.strip())
+        if not is_rule(line):
+            body.append(line.strip())
     message = " ".join(body)
     return message if message.startswith(title) or not title else f"{title}: {message}" if message else title
 
