@@ -36,7 +36,7 @@ class ConcatDense(nn.Module):
         widths = [p.shape[-1] for p in parts]
         kernel = self.param("kernel", self.kernel_init, (sum(widths), self.features), jnp.float32)
         bias = self.param("bias", nn.initializers.zeros_init(), (self.features,), jnp.float32)
-        dtype = self.dtype or jnp.result_type(*parts, jnp.float32)
+        dtype = self.dtype or jnp.result_type(*parts, kernel, bias)  # as nn.Dense promotes
         out, row = bias.astype(dtype), 0
         for part, width in zip(parts, widths):
             out = out + jnp.dot(part.astype(dtype), kernel[row: row + width].astype(dtype))
@@ -61,7 +61,7 @@ class MLP(nn.Module):
     def __call__(self, x: jax.Array | Sequence[jax.Array]) -> jax.Array:
         act = ACTIVATIONS[self.activation]
         widths = (*self.hidden, self.out_dim)
-        parts = (x,) if isinstance(x, jax.Array) else tuple(x)
+        parts = tuple(x) if isinstance(x, (list, tuple)) else (x,)
         x = ConcatDense(widths[0], self.kernel_init, self.dtype, name="Dense_0")(parts)
         for i, width in enumerate(widths[1:], start=1):
             dense = nn.Dense(width, kernel_init=self.kernel_init, dtype=self.dtype, name=f"Dense_{i}")

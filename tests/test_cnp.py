@@ -9,7 +9,7 @@ import flax.linen as nn
 
 from mwcnp_jax.cnp import (CNP, CNPConfig, CNPTrainer, ContextBatch, fit_normalizer, sample_batch,
                            to_device_dataset)
-from mwcnp_jax.networks import ConcatDense, CNPDecoder
+from mwcnp_jax.networks import MLP, ConcatDense, CNPDecoder
 
 CFG = CNPConfig(encoder_hidden=(64, 64), latent_dim=32, decoder_hidden=(64,), batch_tasks=16,
                 max_context=10, n_targets=16, learning_rate=3e-3)
@@ -71,6 +71,13 @@ def test_concat_dense_is_dense_on_the_concatenation():
     concatenated = jnp.concatenate([targets, jnp.broadcast_to(latent, (5, 4))], -1)
     np.testing.assert_allclose(split.apply(params, (targets, latent)),
                                nn.Dense(7).apply(params, concatenated), rtol=1e-5, atol=1e-6)
+
+
+def test_mlp_reads_a_numpy_array_as_one_input():
+    mlp = MLP((4,), 2)
+    x = np.ones((5, 3), np.float32)
+    params = mlp.init(jax.random.PRNGKey(0), jnp.asarray(x))
+    np.testing.assert_array_equal(mlp.apply(params, x), mlp.apply(params, jnp.asarray(x)))
 
 
 def test_decoder_reads_one_latent_for_many_queries():
