@@ -34,7 +34,9 @@ import numpy as np
 from benchmarks import common
 from mwcnp_jax.cnp import (
     CNP,
+    CNPBatch,
     CNPConfig,
+    ContextBatch,
     CNPTrainer,
     CNPTrainState,
     fit_normalizer,
@@ -128,26 +130,21 @@ def variant_loss(cnp: CNP, net, norm, batch, dtype, split: bool):
     count = jnp.maximum(jnp.sum(tgt.mask, -1), 1)
     task_mean = lambda x: jnp.sum(jnp.where(tgt.mask, x, 0.0), -1) / count
     loss = jnp.mean(task_mean(-gaussian_log_prob(mu, jnp.log(sigma), delta)))
-    if len(dec) > 1:  # the termination head: an MLP on [s, a, r, stop_gradient(mu)]
-        mu_in = jax.lax.stop_gradient(mu)
-        if split:
-            first = _first_layer_split(dec[1][0], [(x_tgt, False), (latent, True), (mu_in, False)], dtype)
-            logit = _mlp(dec[1], None, dtype, first=first)
-        else:
-            logit = _mlp(dec[1], jnp.concatenate([x_full, mu_in], -1), dtype)
-        bce = optax.sigmoid_binary_cross_entropy(logit[..., 0].astype(jnp.float32),
-                                                 batch.target_done.astype(jnp.float32))
-        loss = loss + cnp.cfg.termination_weight * jnp.mean(task_mean(bce))
-    elif out.shape[-1] > 2 * d:  # an older decoder layout: the logit as one more output
-        bce = optax.sigmoid_binary_cross_entropy(out[..., 2 * d], batch.target_done.astype(jnp.float32))
-        loss = loss + cnp.cfg.termination_weight * jnp.mean(task_mean(bce))
-    return loss
+    # the termination head: an MLP on [s, a, r, stop_gradient(mu)]
+    mu_in = jax.lax.stop_gradient(mu)
+    if split:
+        first = _first_layer_split(dec[1][0], [(x_tgt, False), (latent, True), (mu_in, False)], dtype)
+        logit = _mlp(dec[1], None, dtype, first=first)
+    else:
+        logit = _mlp(dec[1], jnp.concatenate([x_full, mu_in], -1), dtype)
+    bce = optax.sigmoid_binary_cross_entropy(logit[..., 0].astype(jnp.float32),
+                                             batch.target_done.astype(jnp.float32))
+    return loss + cnp.cfg.termination_weight * jnp.mean(task_mean(bce))
 
 
 def packed_sample_batch(key, packed, n_valid, n_rows, cfg: CNPConfig, obs_dim: int, act_dim: int):
-    """``sample_batch`` with the same random draws from one packed ``[rows, M, 2 obs + act]`` array."""
-    from mwcnp_jax.cnp import CNPBatch, ContextBatch
-
+    """``sample_batch`` with the same random draws from one packed ``[rows, M, 2 obs + act + 1]``
+    array."""
     batch_key, ctx_key, tgt_key, size_key = jax.random.split(key, 4)
     rows = jax.random.randint(batch_key, (cfg.batch_tasks,), 0, n_rows)
     nv = n_valid[rows]
@@ -155,7 +152,7 @@ def packed_sample_batch(key, packed, n_valid, n_rows, cfg: CNPConfig, obs_dim: i
     def draw(k, count):
         u = jax.random.uniform(k, (cfg.batch_tasks, count))
         cols = jnp.minimum((u * nv[:, None]).astype(jnp.int32), nv[:, None] - 1)
-        x = packed[rows[:, None], cols]  # one gather for obs, next obs, action (and done)
+        x = packed[rows[:, None], cols]  # one gather for obs, next obs, action and done
         d = obs_dim
         return x[..., :d], x[..., 2 * d: 2 * d + act_dim], x[..., d: 2 * d], x[..., 2 * d + act_dim:]
 
@@ -164,17 +161,13 @@ def packed_sample_batch(key, packed, n_valid, n_rows, cfg: CNPConfig, obs_dim: i
     context = ContextBatch(*draw(ctx_key, cfg.max_context)[:3], cmask)
     *target, done = draw(tgt_key, cfg.n_targets)
     target = ContextBatch(*target, jnp.ones((cfg.batch_tasks, cfg.n_targets), bool))
-    if "target_done" in CNPBatch._fields:
-        return CNPBatch(context, target, done[..., 0] > 0.5)
-    return CNPBatch(context, target)
+    return CNPBatch(context, target, done[..., 0] > 0.5)
 
 
 def pack(data) -> jax.Array:
-    """``[rows, M, obs | next_obs | action (| done)]`` from a DeviceDataset."""
-    parts = [data.obs, data.next_obs, data.action]
-    if hasattr(data, "done"):
-        parts.append(data.done.astype(jnp.float32)[..., None])
-    return jnp.concatenate(parts, -1)
+    """``[rows, M, obs | next_obs | action | done]`` from a DeviceDataset."""
+    return jnp.concatenate([data.obs, data.next_obs, data.action,
+                            data.done.astype(jnp.float32)[..., None]], -1)
 
 
 def variant_step(cnp: CNP, dtype, split: bool, packed: bool):
@@ -255,7 +248,8 @@ def traffic_and_flops(batch_tasks: int, obs_dim: int, act_dim: int, cfg: CNPConf
 
 
 def time_library(obs_dim, act_dim, batch_tasks, repeats, precision=None, compute_dtype="float32"):
-    """Time the library's jitted step; records ``|loss - float32 library loss|`` on one batch."""
+    """Time the library's jitted step. With a ``precision`` or a non-float32 ``compute_dtype`` it
+    records ``|loss - float32 library loss|`` on one batch (the plain step is that library)."""
     normalizer, data = synthetic(obs_dim, act_dim)
     trainer = CNPTrainer(CNP(obs_dim, act_dim, cnp_config(batch_tasks, compute_dtype)))
     if precision is None:
@@ -265,9 +259,12 @@ def time_library(obs_dim, act_dim, batch_tasks, repeats, precision=None, compute
             with jax.default_matmul_precision(precision):
                 return _f(state, key, data)
     state0 = trainer.init(jax.random.PRNGKey(0), normalizer)
-    f32_trainer = CNPTrainer(CNP(obs_dim, act_dim, cnp_config(batch_tasks)))
-    _, m_ref = jax.jit(f32_trainer.step)(state0, jax.random.PRNGKey(123), data)
-    _, m_own = step(state0, jax.random.PRNGKey(123), data)
+    diff = None
+    if precision is not None or compute_dtype != "float32":
+        f32_trainer = CNPTrainer(CNP(obs_dim, act_dim, cnp_config(batch_tasks)))
+        _, m_ref = jax.jit(f32_trainer.step)(state0, jax.random.PRNGKey(123), data)
+        _, m_own = step(state0, jax.random.PRNGKey(123), data)
+        diff = abs(float(m_ref["loss"]) - float(m_own["loss"]))
     holder = {"state": state0, "i": 0}
 
     def once():
@@ -276,7 +273,8 @@ def time_library(obs_dim, act_dim, batch_tasks, repeats, precision=None, compute
         return holder["state"], metrics
 
     t = common.time_call(once, repeats, warmup=2)
-    t["loss_abs_diff_vs_library"] = abs(float(m_ref["loss"]) - float(m_own["loss"]))
+    if diff is not None:
+        t["loss_abs_diff_vs_library"] = diff
     return t
 
 
@@ -291,8 +289,7 @@ def time_variant(obs_dim, act_dim, batch_tasks, repeats, dtype, split, packed):
     # the f32 variants compute the library's loss: check on one batch
     _, m_lib = jax.jit(trainer.step)(state0, jax.random.PRNGKey(123), data)
     _, m_var = step(state0, jax.random.PRNGKey(123), data, packed_data)
-    lib_loss = m_lib["loss"] if "loss" in m_lib else m_lib["nll"]
-    diff = abs(float(lib_loss) - float(m_var["nll"]))
+    diff = abs(float(m_lib["loss"]) - float(m_var["nll"]))
     holder = {"state": state0, "i": 0}
 
     def once():
@@ -366,7 +363,7 @@ def run(quick: bool = False, out=common.DEFAULT_OUT) -> dict:
         base = next(r["timing"]["median_s"] for r in results if "timing" in r)
         rows.append([label, common.fmt_s(t["median_s"]), f"{base / t['median_s']:.2f}x",
                      common.fmt_s(floor["hbm_floor_s_h100"]),
-                     f"{t.get('loss_abs_diff_vs_library', 0.0):.1e}"])
+                     f"{t['loss_abs_diff_vs_library']:.1e}" if "loss_abs_diff_vs_library" in t else "-"])
     record["variants"] = {"batch_tasks": b, "dims": "walker", "results": results}
     record["variants_table"] = common.print_table(
         f"CNP step variants, Walker dims, {b} tasks x ({N_CONTEXT} + {N_TARGET})",

@@ -47,9 +47,10 @@ def hardware() -> dict:
     return record
 
 
-def versions() -> dict:
+def versions(extra: tuple[str, ...] = ()) -> dict:
+    """Python and the stack's package versions (None where not installed), plus ``extra``."""
     out = {"python": sys.version.split()[0]}
-    for name in ("jax", "jaxlib", "flax", "optax", "numpy"):
+    for name in ("jax", "jaxlib", "flax", "optax", "numpy", *extra):
         try:
             out[name] = metadata.version(name)
         except metadata.PackageNotFoundError:
@@ -99,6 +100,11 @@ def print_table(title: str, headers: list[str], rows: list[list[Any]]) -> str:
     return text
 
 
+def record_path(out_dir: Path, name: str, quick: bool) -> Path:
+    """``out_dir/<name>[_quick]_<backend>.json``: a smoke run never replaces a full record."""
+    return Path(out_dir) / f"{name}{'_quick' if quick else ''}_{jax.default_backend()}.json"
+
+
 def write_record(out_dir: Path, name: str, record: dict, quick: bool) -> Path:
     """Write ``record`` with hardware, versions and command to ``out_dir/<name>[_quick]_<backend>.json``."""
     out_dir = Path(out_dir)
@@ -106,7 +112,7 @@ def write_record(out_dir: Path, name: str, record: dict, quick: bool) -> Path:
     full = {"benchmark": name, "quick": quick, "command": command(), "hardware": hardware(),
             "versions": versions(), "time_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
             **record}
-    path = out_dir / f"{name}{'_quick' if quick else ''}_{jax.default_backend()}.json"
+    path = record_path(out_dir, name, quick)
     tmp = path.with_suffix(".tmp")
     tmp.write_text(json.dumps(full, indent=1, default=float) + "\n")
     tmp.replace(path)

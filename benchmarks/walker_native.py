@@ -31,7 +31,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import sys
 import time
 
 import jax
@@ -40,9 +39,11 @@ import mujoco
 import numpy as np
 from mujoco import rollout as mj_rollout
 
-from benchmarks.walker_throughput import hardware, versions
+from benchmarks import common
+from benchmarks.walker_throughput import MUJOCO_PACKAGES
 from mwcnp_jax.envs import walker_native
 from mwcnp_jax.envs.walker import WalkerEnv
+from mwcnp_jax.io import atomic_write_json
 
 TASK_COUNTS = (100, 1000)
 QUICK_TASK_COUNTS = (16, 100)
@@ -107,25 +108,24 @@ def bare_inputs(n_tasks: int, steps: int):
         [np.asarray(getattr(params, f), np.float32).reshape(n_tasks, -1) for f in walker_native.PARAM_FIELDS], 1
     )
     models = list(engine.models_for(flat))
-    nthread = os.cpu_count()
-    datas = [mujoco.MjData(models[0]) for _ in range(nthread)]
+    datas = [mujoco.MjData(models[0]) for _ in range(os.cpu_count())]
     initial = np.concatenate(
         [np.zeros((n_tasks, 1)), np.asarray(state.qpos, np.float64), np.asarray(state.qvel, np.float64)], 1
     )
     control = np.repeat(np.asarray(actions, np.float64), env.frame_skip, axis=1)
-    return env, models, datas, initial, control, nthread
+    return env, models, datas, initial, control
 
 
 def bare_call(pool, n_tasks: int, steps: int):
     """One ``mujoco.rollout`` call over the whole horizon."""
-    _, models, datas, initial, control, _ = bare_inputs(n_tasks, steps)
+    _, models, datas, initial, control = bare_inputs(n_tasks, steps)
     warm = np.zeros((n_tasks, models[0].nv))
     return lambda: pool.rollout(models, datas, initial, control, initial_warmstart=warm)[0]
 
 
 def bare_per_step_call(pool, n_tasks: int, steps: int):
     """``mujoco.rollout`` once per env step (``nstep=frame_skip``), the warm start carried."""
-    env, models, datas, initial, control, _ = bare_inputs(n_tasks, steps)
+    env, models, datas, initial, control = bare_inputs(n_tasks, steps)
     k, nstate = env.frame_skip, initial.shape[1]
 
     def call():
@@ -186,24 +186,24 @@ def main(argv=None) -> None:
     parser.add_argument("--tasks", type=int, nargs="*", help=f"task counts (default {TASK_COUNTS})")
     parser.add_argument("--steps", type=int, help="env steps per timed call (default 25; quick 10)")
     parser.add_argument("--repeats", type=int, default=3)
-    parser.add_argument("--out", help="JSON path (default benchmarks/results/walker_native_cpu.json)")
+    parser.add_argument("--out", help="JSON path (default benchmarks/results/walker_native[_quick]_<backend>.json)")
     args = parser.parse_args(argv)
 
     counts = args.tasks or (QUICK_TASK_COUNTS if args.quick else TASK_COUNTS)
     steps = args.steps or (10 if args.quick else 25)
     repeats = 1 if args.quick else args.repeats
-    out = args.out or os.path.join(os.path.dirname(os.path.abspath(__file__)), "results", "walker_native_cpu.json")
+    out = args.out or common.record_path(common.DEFAULT_OUT, "walker_native", args.quick)
     os.makedirs(os.path.dirname(os.path.abspath(out)), exist_ok=True)
     record = {
         "benchmark": "walker_native",
-        "command": " ".join([os.path.basename(sys.executable)] + sys.argv),
-        "hardware": hardware(),
-        "versions": versions(),
-        "load_average_at_start": os.getloadavg(),
+        "quick": args.quick,
+        "command": common.command(),
+        "hardware": common.hardware(),
+        "versions": common.versions(MUJOCO_PACKAGES),
         "settings": {k: getattr(WalkerEnv, k) for k in ("timestep", "frame_skip", "iterations", "ls_iterations", "eulerdamp")},
         "rows": [],
     }
-    print(json.dumps({k: record[k] for k in ("hardware", "versions", "load_average_at_start")}))
+    print(json.dumps({k: record[k] for k in ("hardware", "versions")}))
     print(f"{'engine':<22} {'tasks':>6} {'K phys/s':>10} {'K phys/cpu-s':>13} {'best s':>8} {'first s':>8}")
 
     def add(r):
@@ -211,8 +211,7 @@ def main(argv=None) -> None:
         print(f"{r['engine']:<22} {r['tasks']:>6} {r['physics_steps_per_s'] / 1e3:>10.1f} "
               f"{r['physics_steps_per_cpu_s'] / 1e3:>13.1f} "
               f"{r['seconds_best']:>8.3f} {r['first_call_s']:>8.2f}", flush=True)
-        with open(out, "w") as f:
-            json.dump(record, f, indent=1)
+        atomic_write_json(out, record)
 
     ratios = {}
     pool = mj_rollout.Rollout(nthread=os.cpu_count())
@@ -228,8 +227,7 @@ def main(argv=None) -> None:
         }
     record["ratios"] = ratios
     record["load_average_at_end"] = os.getloadavg()
-    with open(out, "w") as f:
-        json.dump(record, f, indent=1)
+    atomic_write_json(out, record)
     pool.close()
     for n, r in ratios.items():
         print(f"{n} tasks: " + ", ".join(f"{k} {v:.2f}" for k, v in r.items()))

@@ -20,11 +20,8 @@ from __future__ import annotations
 
 import argparse
 import copy
-import importlib.metadata
 import json
 import os
-import platform
-import sys
 import time
 
 import jax
@@ -33,7 +30,9 @@ import mujoco
 import numpy as np
 from mujoco import rollout as mj_rollout
 
+from benchmarks import common
 from mwcnp_jax.envs.walker import WalkerEnv, load_mj_model
+from mwcnp_jax.io import atomic_write_json
 
 SETTINGS = {
     "fast": dict(iterations=2, ls_iterations=4, eulerdamp=False),
@@ -48,30 +47,7 @@ TASK_COUNTS = {"gpu": (1, 64, 1024, 4096, 16384), "cpu": (1, 16, 64, 256)}
 QUICK_TASK_COUNTS = {"gpu": (1, 1024), "cpu": (1, 64)}
 
 
-def hardware() -> dict:
-    cpu = platform.processor() or platform.machine()
-    try:
-        with open("/proc/cpuinfo") as f:
-            cpu = next(line.split(":", 1)[1].strip() for line in f if line.startswith("model name"))
-    except (OSError, StopIteration):
-        pass
-    devices = jax.devices()
-    return {
-        "backend": jax.default_backend(),
-        "devices": [d.device_kind for d in devices],
-        "cpu": cpu,
-        "cpu_count": os.cpu_count(),
-    }
-
-
-def versions() -> dict:
-    out = {"python": sys.version.split()[0]}
-    for name in ("jax", "jaxlib", "mujoco", "mujoco-mjx", "numpy"):
-        try:
-            out[name] = importlib.metadata.version(name)
-        except importlib.metadata.PackageNotFoundError:
-            out[name] = None
-    return out
+MUJOCO_PACKAGES = ("mujoco", "mujoco-mjx")
 
 
 def make_rollout(env: WalkerEnv, steps: int):
@@ -186,22 +162,21 @@ def main(argv=None) -> None:
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--no-extra", action="store_true", help="skip the extra solver settings")
     parser.add_argument("--native-tasks", type=int, help="tasks for native MuJoCo (default: min(max, 1024))")
-    parser.add_argument("--out", help="JSON path (default benchmarks/results/walker_throughput_<platform>.json)")
+    parser.add_argument("--out", help="JSON path (default benchmarks/results/walker_throughput[_quick]_<backend>.json)")
     args = parser.parse_args(argv)
 
     backend = "gpu" if jax.default_backend() == "gpu" else "cpu"
     counts = args.tasks or (QUICK_TASK_COUNTS if args.quick else TASK_COUNTS)[backend]
     steps = args.steps or (10 if args.quick else (100 if backend == "gpu" else 25))
     repeats = 1 if args.quick else args.repeats
-    out = args.out or os.path.join(
-        os.path.dirname(os.path.abspath(__file__)), "results", f"walker_throughput_{backend}.json"
-    )
+    out = args.out or common.record_path(common.DEFAULT_OUT, "walker_throughput", args.quick)
     os.makedirs(os.path.dirname(os.path.abspath(out)), exist_ok=True)
     record = {
         "benchmark": "walker_throughput",
-        "command": " ".join([os.path.basename(sys.executable)] + sys.argv),
-        "hardware": hardware(),
-        "versions": versions(),
+        "quick": args.quick,
+        "command": common.command(),
+        "hardware": common.hardware(),
+        "versions": common.versions(MUJOCO_PACKAGES),
         "env": {"timestep": WalkerEnv.timestep, "frame_skip": WalkerEnv.frame_skip},
         "settings": SETTINGS,
         "rows": [],
@@ -212,8 +187,7 @@ def main(argv=None) -> None:
     def add(row):
         record["rows"].append(row)
         print_row(row)
-        with open(out, "w") as f:  # written after every row, so a cut-off run keeps its results
-            json.dump(record, f, indent=1)
+        atomic_write_json(out, record)  # after every row, so a cut-off run keeps its results
 
     for n_tasks in counts:
         for setting in MAIN_SETTINGS:
@@ -231,8 +205,7 @@ def main(argv=None) -> None:
     record["speedup_fast_over_brax_default"] = {
         n: fast[n]["physics_steps_per_s"] / brax[n]["physics_steps_per_s"] for n in fast if n in brax
     }
-    with open(out, "w") as f:
-        json.dump(record, f, indent=1)
+    atomic_write_json(out, record)
     print("speedup fast / brax_default:", {n: round(v, 2) for n, v in record["speedup_fast_over_brax_default"].items()})
     print("wrote", out)
 
