@@ -3,8 +3,7 @@
 Each task has a task latent (random here: the cost does not depend on its value) and runs
 ``rollouts`` imagined rollouts from one initial observation with the stochastic NoRML policy
 (2 x 50 tanh); every step is one policy forward, one CNP decoder forward and a Gaussian sample
-(``CNP.sample_transition``, which also gives the termination head's prediction; with the older
-library API, ``CNP.sample_next_obs``), then the environment's reward and termination rules on the
+(``CNP.sample_transition``, which also gives the termination head's prediction), then the environment's reward and termination rules on the
 predicted observation. Dimensions: the point agent (obs 2, act 2, horizon 10) and the Walker
 (obs 17, act 6, horizon 1000; its reward/termination rules written here so that mujoco is not
 needed). The whole batch is one jitted call; the scan runs every step even after termination
@@ -16,7 +15,6 @@ needed). The whole batch is one jitted call; the scan runs every step even after
 from __future__ import annotations
 
 import dataclasses
-import inspect
 import time
 
 import jax
@@ -62,9 +60,6 @@ class WalkerDims(Environment):
         return ~((height > 0.8) & (height < 2.0) & (angle > -1.0) & (angle < 1.0))
 
 
-NEW_API = "sample_transition" in inspect.signature(imagined_rollout).parameters
-
-
 def make_hallucinate(env: Environment, n_rollouts: int, horizon: int, seed: int = 0):
     """A jitted ``(latents [tasks, latent], key) -> Transition [tasks, rollouts, T]`` and its inputs."""
     cfg = REFERENCE_CONFIGS["point_norml"]
@@ -76,10 +71,7 @@ def make_hallucinate(env: Environment, n_rollouts: int, horizon: int, seed: int 
     initial_obs = jnp.zeros(env.obs_dim, jnp.float32)
 
     def per_task(latent, key):
-        if NEW_API:
-            model_fn = lambda k, obs, a: cnp.sample_transition(model, latent, k, obs, a)
-        else:
-            model_fn = lambda k, obs, a: cnp.sample_next_obs(model, latent, k, obs, a)
+        model_fn = lambda k, obs, a: cnp.sample_transition(model, latent, k, obs, a)
         keys = jax.random.split(key, n_rollouts)
         return jax.vmap(lambda k: imagined_rollout(env, model_fn, act, k, initial_obs, horizon))(keys)
 
@@ -123,7 +115,7 @@ def run(quick: bool = False, out=common.DEFAULT_OUT) -> dict:
         results.append(r)
         rows.append([env.name, f"{n_tasks} x {n_rollouts}", horizon, common.fmt_s(r["timing"]["median_s"]),
                      common.fmt_rate(r["imagined_steps_per_s"]), f"{r['first_call_s']:.1f} s"])
-    record = {"api": "sample_transition" if NEW_API else "sample_next_obs", "cases": results}
+    record = {"api": "sample_transition", "cases": results}
     target = [r for r in results if r["env"] == "walker_dims" and r["tasks"] == 100 and r["horizon"] == 1000]
     if target:
         record["walker_100x24x1000_s"] = target[0]["timing"]["median_s"]

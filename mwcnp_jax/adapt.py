@@ -59,8 +59,9 @@ class TaskEvaluation(NamedTuple):
     episode_length: dict  # "real" / "imagined" -> [] mean length under the meta-policy
 
 
-def first_transitions(rollout: Transition, n: int | None) -> Transition:
-    """Keep only the first ``n`` transitions valid (``None`` keeps the whole rollout)."""
+def first_transitions(rollout: Transition, n: int | jax.Array | None) -> Transition:
+    """Keep only the first ``n`` transitions valid (``None`` keeps the whole rollout; ``n`` may
+    be traced, so one compiled evaluation serves every context size)."""
     if n is None:
         return rollout
     return rollout._replace(mask=rollout.mask & (jnp.arange(rollout.mask.shape[-1]) < n))
@@ -92,7 +93,7 @@ class Evaluator:
     norml_cfg: NormlConfig
     cnp: CNP
     eval_cfg: EvalConfig
-    n_context_transitions: int | None = None
+    n_context_transitions: int | jax.Array | None = None
     mesh: Mesh | None = None
 
     def adapt(self, meta_params: MetaParams, cnp_model: CNPModel, task_params: PyTree, key: jax.Array):

@@ -26,6 +26,7 @@ import optax
 from flax import struct
 
 from mwcnp_jax.networks import CNPDecoder, CNPEncoder, gaussian_log_prob
+from mwcnp_jax.numerics import all_finite, keep_if, masked_mean
 from mwcnp_jax.sharding import Mesh, constrain
 
 
@@ -157,11 +158,14 @@ class CNP:
     def _inputs(self, norm: Normalizer, obs, action):
         return (obs - norm.obs_mean) / norm.obs_std, (action - norm.action_mean) / norm.action_std
 
+    def _standardised_delta(self, norm: Normalizer, obs, next_obs):
+        return (next_obs - obs - norm.delta_mean) / norm.delta_std
+
     def latent(self, model: CNPModel, context: ContextBatch) -> jax.Array:
         """Mean encoding of the valid transitions of ``context [N]`` -> ``[latent_dim]``."""
         norm = model.normalizer
         obs, action = self._inputs(norm, context.obs, context.action)
-        delta = (context.next_obs - context.obs - norm.delta_mean) / norm.delta_std
+        delta = self._standardised_delta(norm, context.obs, context.next_obs)
         codes = self.encoder.apply(model.net["encoder"], obs, action, delta).astype(jnp.float32)
         weights = context.mask.astype(codes.dtype)[..., None]
         return jnp.sum(codes * weights, axis=-2) / jnp.maximum(jnp.sum(weights, axis=-2), 1.0)
@@ -201,12 +205,10 @@ class CNP:
         latent = self.latent(model, context)
         mu, sigma, done_logit = self._standardised_prediction(model, latent, target.obs, target.action)
         norm = model.normalizer
-        delta = (target.next_obs - target.obs - norm.delta_mean) / norm.delta_std
+        delta = self._standardised_delta(norm, target.obs, target.next_obs)
         nll = -gaussian_log_prob(mu, jnp.log(sigma), delta)
         bce = optax.sigmoid_binary_cross_entropy(done_logit, target_done.astype(done_logit.dtype))
-        count = jnp.maximum(jnp.sum(target.mask), 1)
-        mean = lambda x: jnp.sum(jnp.where(target.mask, x, 0.0)) / count
-        return mean(nll), mean(bce)
+        return masked_mean(nll, target.mask), masked_mean(bce, target.mask)
 
     def losses(self, model: CNPModel, batch: CNPBatch) -> tuple[jax.Array, jax.Array]:
         """Batch means of :meth:`task_losses` -> ``(nll, termination_bce)``."""
@@ -290,15 +292,12 @@ class CNPTrainer:
         batch = constrain(sample_batch(key, data, self.cnp.cfg), self.mesh)
         loss_of_net = lambda net: self.cnp.loss(state.model.replace(net=net), batch)
         loss, grads = jax.value_and_grad(loss_of_net)(state.model.net)
-        finite = jnp.isfinite(loss) & jnp.all(
-            jnp.stack([jnp.all(jnp.isfinite(g)) for g in jax.tree_util.tree_leaves(grads)])
-        )
+        finite = jnp.isfinite(loss) & all_finite(grads)
         updates, opt_state = make_cnp_optimizer(self.cnp.cfg).update(grads, state.opt_state)
         net = optax.apply_updates(state.model.net, updates)
-        keep = lambda new, old: jax.tree_util.tree_map(lambda a, b: jnp.where(finite, a, b), new, old)
         new_state = CNPTrainState(
-            state.model.replace(net=keep(net, state.model.net)),
-            keep(opt_state, state.opt_state),
+            state.model.replace(net=keep_if(finite, net, state.model.net)),
+            keep_if(finite, opt_state, state.opt_state),
             state.step + 1,
         )
         return new_state, {"loss": loss, "update_skipped": ~finite}

@@ -31,7 +31,6 @@ from mwcnp_jax.io import (
     atomic_write_json,
     read_json,
     sha256_bytes,
-    sha256_file,
 )
 
 FORMAT = "mwcnp-offline-dataset"
@@ -83,6 +82,19 @@ def library_versions() -> dict[str, str]:
     return versions
 
 
+def check_meta(meta: dict, root: Path, advice: str = "", **expected) -> None:
+    """Raise :class:`DatasetError` unless ``meta`` is this library's format and version and has
+    every ``expected`` value (``None``: any); ``advice`` ends the message of a mismatch."""
+    if meta.get("format") != FORMAT:
+        raise DatasetError(f"{root} is not an mwcnp_jax offline dataset")
+    if meta.get("format_version") != FORMAT_VERSION:
+        raise DatasetError(f"dataset {root} has format version {meta.get('format_version')}, "
+                           f"this library reads version {FORMAT_VERSION}")
+    for key, want in expected.items():
+        if want is not None and meta.get(key) != want:
+            raise DatasetError(f"dataset {root} has {key}={meta.get(key)!r}, expected {want!r}{advice}")
+
+
 class DatasetWriter:
     """Appends shards to a dataset folder; resumable (``truncate`` drops shards past a point)."""
 
@@ -92,14 +104,9 @@ class DatasetWriter:
         meta_path = self.root / "meta.json"
         if meta_path.exists():
             self.meta = read_json(meta_path, "dataset metadata")
-            expected = dict(env=env_name, obs_dim=obs_dim, act_dim=act_dim, horizon=horizon,
-                            rollouts_per_batch=rollouts_per_batch)
-            for key, value in expected.items():
-                if self.meta.get(key) != value:
-                    raise DatasetError(
-                        f"dataset {self.root} has {key}={self.meta.get(key)!r}, this run needs "
-                        f"{value!r}: use another output folder"
-                    )
+            check_meta(self.meta, self.root, " (this run's): use another output folder", env=env_name,
+                       obs_dim=obs_dim, act_dim=act_dim, horizon=horizon,
+                       rollouts_per_batch=rollouts_per_batch)
         else:
             self.meta = {
                 "format": FORMAT, "format_version": FORMAT_VERSION, "env": env_name,
@@ -115,13 +122,14 @@ class DatasetWriter:
         return len(self.meta["shards"])
 
     def _write_meta(self) -> None:
+        """Write ``meta.json``, its totals summed from the shard list."""
+        for total in ("n_batches", "n_transitions"):
+            self.meta[total] = sum(s[total] for s in self.meta["shards"])
         atomic_write_json(self.root / "meta.json", self.meta)
 
     def truncate(self, n_shards: int) -> None:
         """Forget shards from index ``n_shards`` on (after resuming from an earlier checkpoint)."""
         self.meta["shards"] = self.meta["shards"][:n_shards]
-        self.meta["n_batches"] = sum(s["n_batches"] for s in self.meta["shards"])
-        self.meta["n_transitions"] = sum(s["n_transitions"] for s in self.meta["shards"])
         self.meta["complete"] = False
         self._write_meta()
 
@@ -141,8 +149,6 @@ class DatasetWriter:
             "file": name, "n_batches": int(shard["obs"].shape[0]),
             "n_transitions": int(shard["mask"].sum()), "sha256": sha256_bytes(payload),
         })
-        self.meta["n_batches"] += self.meta["shards"][-1]["n_batches"]
-        self.meta["n_transitions"] += self.meta["shards"][-1]["n_transitions"]
         self._write_meta()
 
     def finish(self) -> None:
@@ -177,16 +183,7 @@ def load_dataset(root, *, env_name: str | None = None, obs_dim: int | None = Non
     if not root.is_dir():
         raise DatasetError(f"dataset folder {root} does not exist")
     meta = read_json(root / "meta.json", "dataset metadata")
-    if meta.get("format") != FORMAT:
-        raise DatasetError(f"{root} is not an mwcnp_jax offline dataset")
-    if meta.get("format_version") != FORMAT_VERSION:
-        raise DatasetError(
-            f"dataset {root} has format version {meta.get('format_version')}, "
-            f"this library reads version {FORMAT_VERSION}"
-        )
-    for key, want in (("env", env_name), ("obs_dim", obs_dim), ("act_dim", act_dim)):
-        if want is not None and meta.get(key) != want:
-            raise DatasetError(f"dataset {root} has {key}={meta.get(key)!r}, expected {want!r}")
+    check_meta(meta, root, env=env_name, obs_dim=obs_dim, act_dim=act_dim)
     if not meta.get("shards"):
         raise DatasetError(f"dataset {root} holds no shards")
     parts = {k: [] for k in SHARD_FIELDS}
@@ -194,10 +191,11 @@ def load_dataset(root, *, env_name: str | None = None, obs_dim: int | None = Non
         path = root / entry["file"]
         if not path.is_file():
             raise DatasetError(f"dataset shard {path} is missing")
-        if sha256_file(path) != entry["sha256"]:
+        raw = path.read_bytes()
+        if sha256_bytes(raw) != entry["sha256"]:
             raise DatasetError(f"dataset shard {path} is corrupted or truncated (checksum mismatch)")
         try:
-            with np.load(path) as npz:
+            with np.load(io.BytesIO(raw)) as npz:
                 shard = {k: npz[k] for k in SHARD_FIELDS}
         except Exception as err:
             raise DatasetError(f"dataset shard {path} is unreadable ({err})") from None

@@ -26,6 +26,7 @@ from flax import struct
 
 from mwcnp_jax.envs.base import Environment
 from mwcnp_jax.networks import GaussianPolicy, PseudoAdvantage, gaussian_log_prob
+from mwcnp_jax.numerics import all_finite, keep_if, masked_mean
 from mwcnp_jax.rollout import Transition, batched_real_rollouts, episode_return
 from mwcnp_jax.sharding import Mesh, constrain
 
@@ -174,12 +175,6 @@ def init_meta_params(key: jax.Array, env: Environment, cfg: NormlConfig) -> Meta
     return MetaParams(policy, advantage, inner_lr, zeros)
 
 
-def masked_mean(values: jax.Array, mask: jax.Array) -> jax.Array:
-    """Mean of ``values`` over entries where ``mask``; 0 when nothing is masked in."""
-    total = jnp.sum(jnp.where(mask, values, 0.0))
-    return total / jnp.maximum(jnp.sum(mask), 1)
-
-
 def discounted_returns(rewards: jax.Array, mask: jax.Array, gamma: float) -> jax.Array:
     """Reward-to-go ``G_t = r_t + gamma G_{t+1}`` over valid steps, ``[..., T] -> [..., T]``."""
     rewards = jnp.where(mask, rewards, 0.0)
@@ -249,6 +244,8 @@ def inner_update(
     if cfg.variant == "dr":
         return params.policy
     if cfg.variant == "norml":
+        # written out rather than policy_gradient_loss, which stops the gradient to the weights:
+        # here it must reach A_psi's parameters (the outer gradient trains them through this step)
         weights = nets.pseudo_advantage(params.advantage, batch)
         inner_loss = lambda p: -masked_mean(
             nets.log_prob(p, batch.obs, batch.action) * weights, batch.mask
@@ -290,13 +287,6 @@ def make_optimizer(cfg: NormlConfig) -> optax.GradientTransformation:
         return optax.chain(optax.clip_by_global_norm(cfg.max_grad_norm), adam)
     return adam
 
-
-def _global_norm(tree) -> jax.Array:
-    return jnp.sqrt(sum(jnp.sum(jnp.square(x)) for x in jax.tree_util.tree_leaves(tree)))
-
-
-def _all_finite(tree) -> jax.Array:
-    return jnp.all(jnp.stack([jnp.all(jnp.isfinite(x)) for x in jax.tree_util.tree_leaves(tree)]))
 
 
 def _log_subset(batch: Transition, keep: int) -> Transition:
@@ -356,13 +346,12 @@ class MetaTrainer:
             lambda p: outer_loss(nets, cfg, p, inner_batch, outer_batch, env.horizon)
         )(params)
 
-        finite = _all_finite(grads) & jnp.isfinite(loss)
+        finite = all_finite(grads) & jnp.isfinite(loss)
         updates, opt_state = make_optimizer(cfg).update(grads, state.opt_state, params)
         new_params = optax.apply_updates(params, updates)
-        keep = lambda new, old: jax.tree_util.tree_map(lambda a, b: jnp.where(finite, a, b), new, old)
         new_state = MetaTrainState(
-            params=keep(new_params, params),
-            opt_state=keep(opt_state, state.opt_state),
+            params=keep_if(finite, new_params, params),
+            opt_state=keep_if(finite, opt_state, state.opt_state),
             iteration=state.iteration + 1,
             skipped_updates=state.skipped_updates + (~finite).astype(jnp.int32),
         )
@@ -370,7 +359,7 @@ class MetaTrainer:
             "pre_update_return": jnp.mean(episode_return(inner_batch)),
             "post_update_return": jnp.mean(episode_return(outer_batch)),
             "outer_loss": loss,
-            "grad_norm": _global_norm(grads),
+            "grad_norm": optax.global_norm(grads),
             "update_skipped": ~finite,
         }
         keep_n = cfg.logged_rollouts_per_phase

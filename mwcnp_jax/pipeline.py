@@ -158,16 +158,15 @@ def _chunk_summary(metrics: dict, chunk: int) -> dict:
     return row
 
 
-def seed_map(fn, n_seeds: int, in_axes=0):
-    """``jax.vmap(fn, in_axes)`` over a leading seed axis; for one seed, index and re-stack
-    instead, so a single-seed run computes exactly what the unbatched functions compute."""
+def seed_map(fn, n_seeds: int):
+    """``jax.vmap(fn)`` over a leading seed axis of every argument; for one seed, index and
+    re-stack instead, so a single-seed run computes exactly what the unbatched functions compute."""
     if n_seeds > 1:
-        return jax.vmap(fn, in_axes=in_axes)
+        return jax.vmap(fn)
 
     def single(*args):
-        axes = in_axes if isinstance(in_axes, (tuple, list)) else (in_axes,) * len(args)
         first = lambda x: jax.tree_util.tree_map(lambda leaf: leaf[0], x)
-        out = fn(*(first(a) if axis == 0 else a for a, axis in zip(args, axes)))
+        out = fn(*map(first, args))
         return jax.tree_util.tree_map(lambda leaf: leaf[None], out)
 
     return single
@@ -216,17 +215,19 @@ def meta_train_stage(env: Environment, norml_cfg: NormlConfig, out: Path, seeds:
     for writer in writers:
         writer.truncate(done_chunks)
     run_chunk = jax.jit(seed_map(lambda s, k: trainer.run(s, k, chunk_iterations), n_seeds))
+    descriptor_table = np.asarray(env.describe_tasks(env.task_params(jnp.arange(env.n_tasks))), np.float32)
     bar = tqdm(total=norml_cfg.n_iterations, initial=done_chunks * chunk_iterations,
                desc="meta-train", unit="it", dynamic_ncols=True)
     for chunk in range(done_chunks, n_chunks):
         state, metrics, batch_log = run_chunk(state, fold_all(root_keys, chunk + 1))
-        metrics, batch_log = to_host((metrics, batch_log))  # log leaves [seeds, iterations, tasks, ...]
+        # log leaves [seeds, iterations, tasks, ...]
+        metrics, batch_log, host_state = to_host((metrics, batch_log, state))
         _check_skipped("meta-train", metrics, chunk)
         first = chunk * chunk_iterations
         for i, writer in enumerate(writers):
-            _append_log(writer, env, jax.tree_util.tree_map(lambda x: x[i], batch_log), first)
+            _append_log(writer, descriptor_table, jax.tree_util.tree_map(lambda x: x[i], batch_log), first)
         history.append(_chunk_summary(metrics, chunk))
-        save_checkpoint(ckpt_path, to_host(state), {"chunks_done": chunk + 1, "history": history})
+        save_checkpoint(ckpt_path, host_state, {"chunks_done": chunk + 1, "history": history})
         _write_jsonl(out / "logs" / "meta_train.jsonl", history)
         log.info("meta-train chunk %d: %s", chunk, history[-1])
         bar.update(chunk_iterations)
@@ -237,12 +238,14 @@ def meta_train_stage(env: Environment, norml_cfg: NormlConfig, out: Path, seeds:
     return state.params
 
 
-def _append_log(writer: DatasetWriter, env: Environment, batch_log, first_iteration: int) -> None:
-    """One chunk's TaskBatchLog ``[iterations, tasks, ...]`` -> one dataset shard."""
+def _append_log(writer: DatasetWriter, descriptor_table: np.ndarray, batch_log,
+                first_iteration: int) -> None:
+    """One chunk's TaskBatchLog ``[iterations, tasks, ...]`` -> one dataset shard;
+    ``descriptor_table [n_tasks]`` is ``env.describe_tasks`` of every task id."""
     n_iterations, n_tasks = batch_log.task_id.shape
     flat = lambda x: x.reshape(-1, *x.shape[2:])
     task_ids = flat(batch_log.task_id).astype(np.int32)
-    descriptors = np.asarray(env.describe_tasks(env.task_params(jnp.asarray(task_ids))), np.float32)
+    descriptors = descriptor_table[task_ids]
     iterations = np.repeat(np.arange(first_iteration, first_iteration + n_iterations), n_tasks)
     writer.append(obs=flat(batch_log.obs), action=flat(batch_log.action),
                   next_obs=flat(batch_log.next_obs), mask=flat(batch_log.mask),
@@ -288,12 +291,12 @@ def cnp_stage(env: Environment, cnp_cfg: CNPConfig, out: Path, seeds: tuple[int,
                desc="cnp", unit="step", dynamic_ncols=True)
     for chunk in range(done_chunks, n_chunks):
         state, metrics = run_chunk(state, fold_all(root_keys, chunk + 1), train_data)
-        metrics = to_host(metrics)
+        metrics, host_state = to_host((metrics, state))
         _check_skipped("cnp", metrics, chunk)
         row = _chunk_summary(metrics, chunk)
-        row.update(step=int(np.max(to_host(state.step))), **validation_row(state.model))
+        row.update(step=int(np.max(host_state.step)), **validation_row(state.model))
         history.append(row)
-        save_checkpoint(ckpt_path, to_host(state), {"chunks_done": chunk + 1, "history": history})
+        save_checkpoint(ckpt_path, host_state, {"chunks_done": chunk + 1, "history": history})
         _write_jsonl(out / "logs" / "cnp.jsonl", history)
         log.info("cnp chunk %d: %s", chunk, row)
         bar.update(cnp_cfg.steps_per_chunk)
@@ -312,12 +315,17 @@ def evaluate_stage(env: Environment, norml_cfg: NormlConfig, cnp_cfg: CNPConfig,
     cnp = CNP(env.obs_dim, env.act_dim, cnp_cfg)
     targets = env.task_params(jnp.asarray(env.target_task_ids))
     keys = seed_keys(seeds, 2)
+
+    @jax.jit
+    def evaluate(meta_params, cnp_model, keys, n_context):  # one compile for every setting
+        evaluator = Evaluator(env, norml_cfg, cnp, eval_cfg, n_context, mesh)
+        one_seed = lambda m, c, k: evaluator.evaluate_tasks(m, c, targets, k)
+        return seed_map(one_seed, len(seeds))(meta_params, cnp_model, keys)
+
     results = {}
     for setting in tqdm(settings, desc="evaluate", unit="setting", dynamic_ncols=True):
-        evaluator = Evaluator(env, norml_cfg, cnp, eval_cfg, setting.n_context_transitions, mesh)
-        evaluate = lambda m, c, k: evaluator.evaluate_tasks(m, c, targets, k)
-        results[setting.name] = to_host(
-            jax.jit(seed_map(evaluate, len(seeds)))(meta_params, cnp_model, keys))
+        n = env.horizon if setting.n_context_transitions is None else setting.n_context_transitions
+        results[setting.name] = to_host(evaluate(meta_params, cnp_model, keys, n))
     return results
 
 

@@ -21,6 +21,7 @@ from scipy import stats as scipy_stats
 from mwcnp_jax.io import atomic_write_bytes
 
 TABLE_METHODS = ("MWCNP", "NORML-1", "ORACLE", "PRE", "OFFSET")
+ADAPTED_METHODS = ("NORML-1", "MWCNP", "ORACLE")  # the three the paper's figures compare
 
 
 def metric_values(returns: np.ndarray, metric: str) -> np.ndarray:
@@ -152,13 +153,13 @@ def per_task_bars(env, spec, evaluations, record, folder: Path) -> None:
     plt = _pyplot()
     for setting in spec.settings:
         evaluation = evaluations[setting.name]
-        methods = ("NORML-1", "MWCNP", "ORACLE")
+        methods = ADAPTED_METHODS
         n_tasks = len(env.target_task_ids)
         fig, ax = plt.subplots(figsize=(max(6, 0.7 * n_tasks), 3.5))
         width = 0.8 / len(methods)
         for i, method in enumerate(methods):
             values = metric_values(np.asarray(evaluation.returns[method]), spec.metric)
-            ax.bar(np.arange(n_tasks) + (i - 1) * width, values.mean(1), width, yerr=values.std(1),
+            ax.bar(np.arange(n_tasks) + (i - (len(methods) - 1) / 2) * width, values.mean(1), width, yerr=values.std(1),
                    label=method, capsize=2)
         ax.set_xticks(np.arange(n_tasks), [str(t) for t in env.target_task_ids], rotation=45)
         ax.set_xlabel("target task index")
@@ -210,7 +211,7 @@ def metric_vs_task_parameter(env, spec, evaluations, record, folder: Path) -> No
     params = np.asarray(env.describe_tasks(env.task_params(jnp.asarray(env.target_task_ids))))
     fig, axes = plt.subplots(1, len(spec.settings), figsize=(6 * len(spec.settings), 3.5), squeeze=False)
     for ax, setting in zip(axes[0], spec.settings):
-        for method in ("NORML-1", "MWCNP", "ORACLE"):
+        for method in ADAPTED_METHODS:
             values = metric_values(np.asarray(evaluations[setting.name].returns[method]), spec.metric)
             ax.errorbar(params, values.mean(1), yerr=values.std(1), fmt="o-", capsize=2, label=method)
         ax.set_xlabel(getattr(env, "task_parameter_label", "task parameter"))
@@ -226,7 +227,7 @@ def violins(env, spec, evaluations, record, folder: Path) -> None:
     plt = _pyplot()
     for setting in spec.settings:
         rows = _rows(record, setting.name)
-        methods = [m for m in ("NORML-1", "MWCNP", "ORACLE", "PRE", "OFFSET") if m in rows]
+        methods = [m for m in (*ADAPTED_METHODS, "PRE", "OFFSET") if m in rows]
         fig, ax = plt.subplots(figsize=(6, 4))
         ax.violinplot([rows[m]["per_task"] for m in methods], showmedians=True)
         ax.set_xticks(np.arange(1, len(methods) + 1), methods)

@@ -1,3 +1,5 @@
+import json
+
 import numpy as np
 import pytest
 from flax import serialization
@@ -70,6 +72,16 @@ def test_wrong_environment_or_dimensions_refused(dataset_dir):
         load_dataset(root, obs_dim=17)
 
 
+def test_writer_refuses_to_append_to_another_dataset(dataset_dir):
+    root, _ = dataset_dir
+    with pytest.raises(DatasetError, match="horizon=5, expected 7 .*use another output folder"):
+        DatasetWriter(root, env_name="point", obs_dim=2, act_dim=2, horizon=7, rollouts_per_batch=4, seed=0)
+    meta = json.loads((root / "meta.json").read_text())
+    (root / "meta.json").write_text(json.dumps({**meta, "format": "something else"}))
+    with pytest.raises(DatasetError, match="is not an mwcnp_jax offline dataset"):
+        _writer(root)
+
+
 def test_nan_and_wrong_shapes_refused_on_write(tmp_path):
     writer = _writer(tmp_path / "ds")
     bad = _shard()
@@ -105,6 +117,7 @@ def test_checkpoint_round_trip_and_corruption(tmp_path):
     assert meta == {"chunks_done": 2}
     raw = bytearray(path.read_bytes())
     payload_at = bytes(raw).find(serialization.to_bytes(tree))
+    assert payload_at > 0
     raw[payload_at + 5] ^= 0xFF
     path.write_bytes(bytes(raw))
     with pytest.raises(FileFormatError, match="c.ckpt is corrupted"):

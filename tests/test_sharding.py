@@ -89,9 +89,11 @@ def test_two_seed_quick_run_on_four_devices_matches_one(tmp_path):
         runs[name] = out
     assert "on 4 device(s)" in (runs["four"] / "logs" / "run.log").read_text()
     history = lambda p: [json.loads(l) for l in (p / "logs" / "meta_train.jsonl").read_text().splitlines()]
+    assert history(runs["one"]) and len(history(runs["one"])) == len(history(runs["four"]))
     for a, b in zip(history(runs["one"]), history(runs["four"])):
         assert abs(a["post_update_return"] - b["post_update_return"]) <= 1e-3 * abs(a["post_update_return"])
     rows = lambda p: json.loads((p / "results.json").read_text())["rows"]
+    assert rows(runs["one"]) and len(rows(runs["one"])) == len(rows(runs["four"]))
     for a, b in zip(rows(runs["one"]), rows(runs["four"])):
         assert a["method"] == b["method"]
         assert abs(a["mean"] - b["mean"]) <= 0.01 * abs(a["mean"]), (a["method"], a["mean"], b["mean"])
