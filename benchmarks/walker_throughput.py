@@ -60,12 +60,28 @@ def make_rollout(env: WalkerEnv, steps: int):
             state, total = carry
             action = jax.random.uniform(step_key, (env.act_dim,), minval=-1.0, maxval=1.0)
             result = env.step(None, state, action, params)
-            return (result.state, total + result.reward), result.done
+            return (result.state, total + result.reward), None
 
-        (state, total), done = jax.lax.scan(body, (state, 0.0), jax.random.split(key, steps))
-        return total, done.any(), state.qpos
+        (state, total), _ = jax.lax.scan(body, (state, 0.0), jax.random.split(key, steps))
+        return total, state.qpos
 
     return jax.jit(jax.vmap(one_task))
+
+
+def timed_row(engine: str, setting: str, n_tasks: int, steps: int, frame_skip: int, call,
+              repeats: int) -> tuple[dict, object]:
+    """Time ``call()`` (best of ``repeats`` after a first, compiling call) -> (the row fields both
+    engines share, the first call's result)."""
+    start = time.perf_counter()
+    first = common.block(call())
+    first_call_s = time.perf_counter() - start
+    timing = common.time_call(call, repeats, warmup=0)
+    env_steps = n_tasks * steps / timing["min_s"]
+    row = {"engine": engine, "setting": setting, "tasks": n_tasks, "env_steps_per_call": steps,
+           "frame_skip": frame_skip, "seconds_best": timing["min_s"], "seconds_all": timing["times_s"],
+           "compile_and_first_call_s": first_call_s, "env_steps_per_s": env_steps,
+           "physics_steps_per_s": env_steps * frame_skip}
+    return row, first
 
 
 def time_mjx(setting: str, n_tasks: int, steps: int, repeats: int) -> dict:
@@ -73,30 +89,10 @@ def time_mjx(setting: str, n_tasks: int, steps: int, repeats: int) -> dict:
     params = jax.jit(env.task_params)(jnp.arange(n_tasks))
     keys = jax.random.split(jax.random.PRNGKey(0), n_tasks)
     run = make_rollout(env, steps)
-    start = time.perf_counter()
-    jax.block_until_ready(run(keys, params))
-    compile_s = time.perf_counter() - start
-    times = []
-    for _ in range(repeats):
-        start = time.perf_counter()
-        total, _, qpos = jax.block_until_ready(run(keys, params))
-        times.append(time.perf_counter() - start)
-    best = min(times)
-    env_steps = n_tasks * steps / best
-    return {
-        "engine": "mjx",
-        "setting": setting,
-        **SETTINGS[setting],
-        "tasks": n_tasks,
-        "env_steps_per_call": steps,
-        "frame_skip": env.frame_skip,
-        "seconds_best": best,
-        "seconds_all": times,
-        "compile_and_first_call_s": compile_s,
-        "env_steps_per_s": env_steps,
-        "physics_steps_per_s": env_steps * env.frame_skip,
-        "all_finite": bool(np.isfinite(np.asarray(total)).all() & np.isfinite(np.asarray(qpos)).all()),
-    }
+    row, (total, qpos) = timed_row("mjx", setting, n_tasks, steps, env.frame_skip,
+                                   lambda: run(keys, params), repeats)
+    finite = np.isfinite(np.asarray(total)).all() & np.isfinite(np.asarray(qpos)).all()
+    return {**row, **SETTINGS[setting], "all_finite": bool(finite)}
 
 
 def time_native(n_tasks: int, steps: int, repeats: int, setting: str) -> dict:
@@ -122,27 +118,10 @@ def time_native(n_tasks: int, steps: int, repeats: int, setting: str) -> dict:
         mujoco.mj_getState(models[i], mujoco.MjData(models[i]), initial[i], spec)
     nstep = steps * env.frame_skip
     rng = np.random.default_rng(0)
-    control = np.repeat(rng.uniform(-1, 1, (n_tasks, steps, 6)), env.frame_skip, axis=1)
-    mj_rollout.rollout(models, datas, initial, control, nstep=nstep)
-    times = []
-    for _ in range(repeats):
-        start = time.perf_counter()
-        mj_rollout.rollout(models, datas, initial, control, nstep=nstep)
-        times.append(time.perf_counter() - start)
-    best = min(times)
-    env_steps = n_tasks * steps / best
-    return {
-        "engine": "mujoco_c_rollout",
-        "setting": setting,
-        "nthread": nthread,
-        "tasks": n_tasks,
-        "env_steps_per_call": steps,
-        "frame_skip": env.frame_skip,
-        "seconds_best": best,
-        "seconds_all": times,
-        "env_steps_per_s": env_steps,
-        "physics_steps_per_s": env_steps * env.frame_skip,
-    }
+    control = np.repeat(rng.uniform(-1, 1, (n_tasks, steps, env.act_dim)), env.frame_skip, axis=1)
+    row, _ = timed_row("mujoco_c_rollout", setting, n_tasks, steps, env.frame_skip,
+                       lambda: mj_rollout.rollout(models, datas, initial, control, nstep=nstep), repeats)
+    return {**row, "nthread": nthread}
 
 
 def print_row(row: dict) -> None:
