@@ -30,42 +30,19 @@ import pytest
 
 from mwcnp_jax.envs import make
 from mwcnp_jax.envs.walker import WalkerEnv, WalkerParams, WalkerState, invweight0, load_mj_model
+from walker_helpers import (CONVERGED_SOLVER, CONVERGED_TOL, HORIZON, N_SAMPLED, sampled_and_corner_tasks,
+                            scaled_model, scan_rollout, take)
 
-HORIZON = 20
-N_SAMPLED = 4
-CORNER_SIGNS = np.array([[-1, -1, -1, -1], [1, 1, 1, 1], [-1, 1, -1, 1], [1, -1, 1, -1]])
-CONVERGED_TOL = {"qpos": 5e-4, "qvel": 1e-2}  # measured max 1.3e-5 and 2.1e-4
 FAST_MEDIAN_TOL = {"qpos": 5e-3, "qvel": 0.5}
 FAST_MAX_TOL = {"qpos": 0.3, "qvel": 25.0}
 
 ENV = WalkerEnv(backend="mjx")
-CONVERGED_ENV = WalkerEnv(iterations=100, ls_iterations=50, eulerdamp=True, backend="mjx")
-
-
-def concat(*trees):
-    return jax.tree_util.tree_map(lambda *xs: jnp.concatenate(xs), *trees)
-
-
-def take(tree, i):
-    return jax.tree_util.tree_map(lambda x: np.asarray(x[i], np.float64), tree)
-
-
-def native_model(env: WalkerEnv, params: WalkerParams, default_solver: bool) -> mujoco.MjModel:
-    """Native model of one task; its derived constants stay stale, as after attribute writes."""
-    if default_solver:
-        model = load_mj_model(env.timestep, iterations=100, ls_iterations=50, eulerdamp=True)
-    else:
-        model = load_mj_model(env.timestep, env.iterations, env.ls_iterations, env.eulerdamp)
-    model.body_mass[:] *= params.body_mass
-    model.body_inertia[:] *= params.body_inertia
-    model.geom_friction[:] *= params.geom_friction
-    model.dof_damping[:] *= params.dof_damping
-    return model
+CONVERGED_ENV = WalkerEnv(**CONVERGED_SOLVER, backend="mjx")
 
 
 def native_rollout(env, params, qpos, qvel, actions):
     """-> (states before each step [T, 27] (qpos, qvel, warmstart), next (qpos, qvel) [T, 18])."""
-    model = native_model(env, params, default_solver=True)
+    model = scaled_model(params, timestep=env.timestep, **CONVERGED_SOLVER)
     data = mujoco.MjData(model)
     data.qpos[:], data.qvel[:] = qpos, qvel
     before, after = [], []
@@ -78,24 +55,10 @@ def native_rollout(env, params, qpos, qvel, actions):
     return np.array(before), np.array(after)
 
 
-def rollout(env, state, params, actions):
-    """Unbatched rollout ``actions [T, 6]`` -> StepResult with leaves ``[T, ...]``."""
-
-    def body(state, action):
-        result = env.step(None, state, action, params)
-        return result.state, result
-
-    return jax.lax.scan(body, state, actions)[1]
-
-
 @pytest.fixture(scope="module")
 def tasks():
     """Sampled and corner tasks, initial states and random actions ``[n, T, 6]``."""
-    params = concat(ENV.task_params(jnp.arange(N_SAMPLED)), ENV.corner_params(CORNER_SIGNS))
-    n = N_SAMPLED + len(CORNER_SIGNS)
-    state, obs = jax.vmap(ENV.reset)(jax.random.split(jax.random.PRNGKey(1), n), params)
-    actions = jax.random.uniform(jax.random.PRNGKey(2), (n, HORIZON, 6), minval=-1.0, maxval=1.0)
-    return params, state, obs, actions
+    return sampled_and_corner_tasks(ENV)
 
 
 @pytest.fixture(scope="module")
@@ -111,7 +74,7 @@ def native(tasks):
 @pytest.fixture(scope="module")
 def fast_rollouts(tasks):
     params, state, _, actions = tasks
-    return jax.jit(jax.vmap(lambda s, p, a: rollout(ENV, s, p, a)))(state, params, actions)
+    return jax.jit(jax.vmap(lambda s, p, a: scan_rollout(ENV, s, p, a)))(state, params, actions)
 
 
 @pytest.fixture(scope="module")
@@ -160,7 +123,7 @@ def test_reset_and_observation_layout(tasks):
 
 def test_parity_converged_solver(tasks, native):
     params, state, _, actions = tasks
-    result = jax.jit(jax.vmap(lambda s, p, a: rollout(CONVERGED_ENV, s, p, a)))(
+    result = jax.jit(jax.vmap(lambda s, p, a: scan_rollout(CONVERGED_ENV, s, p, a)))(
         state, params, actions
     )
     _, after = native
@@ -190,7 +153,7 @@ def test_parity_fast_solver_one_step(tasks, native, batched_step):
 
 def test_vmap_equals_loop(tasks, fast_rollouts):
     params, state, _, actions = tasks
-    single = jax.jit(lambda s, p, a: rollout(ENV, s, p, a))
+    single = jax.jit(lambda s, p, a: scan_rollout(ENV, s, p, a))
     for i in (0, N_SAMPLED):  # one sampled task, one corner
         one = single(take(state, i), take(params, i), actions[i])
         pairs = zip(jax.tree_util.tree_leaves(one), jax.tree_util.tree_leaves(fast_rollouts))
@@ -227,7 +190,7 @@ def test_outputs_finite_reward_and_done(tasks, fast_rollouts):
 
 def test_diverged_step_ends_episode_with_finite_outputs(tasks, batched_step):
     params, state, _, actions = tasks
-    n = N_SAMPLED + len(CORNER_SIGNS)
+    n = actions.shape[0]
     flat = lambda x: jnp.repeat(x, HORIZON, axis=0)  # same shapes as the compiled one-step call
     start = jax.tree_util.tree_map(flat, state)
     qvel = start.qvel.at[0].set(jnp.nan).at[1].set(jnp.full(9, 1e6))
@@ -249,7 +212,7 @@ def test_invweight0_recompute_matches_mj_setconst():
     model = jax.jit(WalkerEnv(invweight="recompute").task_model)(
         jax.tree_util.tree_map(lambda x: jnp.asarray(x, jnp.float32), params)
     )
-    native_m = native_model(ENV, params, default_solver=True)
+    native_m = scaled_model(params, timestep=ENV.timestep, **CONVERGED_SOLVER)
     stale_body, stale_dof = native_m.body_invweight0.copy(), native_m.dof_invweight0.copy()
     mujoco.mj_setConst(native_m, mujoco.MjData(native_m))
     np.testing.assert_allclose(model.body_invweight0, native_m.body_invweight0, rtol=1e-4)

@@ -27,44 +27,19 @@ from mwcnp_jax.envs import walker_native
 from mwcnp_jax.envs.walker import WalkerEnv, load_mj_model
 from mwcnp_jax.norml import MetaTrainer, NormlConfig
 from mwcnp_jax.rollout import real_rollout
+from walker_helpers import (CONVERGED_SOLVER, CONVERGED_TOL, HORIZON, sampled_and_corner_tasks,
+                            scaled_model, scan_rollout, take)
 
-HORIZON = 20
-N_SAMPLED = 4
-CORNER_SIGNS = np.array([[-1, -1, -1, -1], [1, 1, 1, 1], [-1, 1, -1, 1], [1, -1, 1, -1]])
-CONVERGED_TOL = {"qpos": 5e-4, "qvel": 1e-2}  # as test_walker_env.py
 FAST_STEP_TOL = {"qpos": 0.05, "qvel": 5.0}  # worst of 160 steps; measured 1.0e-2 and 0.77
 FAST_STEP_MEDIAN_TOL = {"qpos": 1e-5, "qvel": 1e-3}  # measured 2.4e-7 and 1.4e-5
 NATIVE_F64_TOL = {"qpos": 1e-3, "qvel": 0.1}  # float32 rounding of the state, through 20 steps
 
 NATIVE = WalkerEnv(backend="mujoco")
 MJX = WalkerEnv(backend="mjx")
-CONVERGED = dict(iterations=100, ls_iterations=50, eulerdamp=True)
-
-
-def concat(*trees):
-    return jax.tree_util.tree_map(lambda *xs: jnp.concatenate(xs), *trees)
-
-
-def scan_rollout(env, state, params, actions):
-    def body(state, action):
-        result = env.step(None, state, action, params)
-        return result.state, result
-
-    return jax.lax.scan(body, state, actions)[1]
 
 
 def batched_rollouts(env, params, state, actions):
     return jax.jit(jax.vmap(lambda s, p, a: scan_rollout(env, s, p, a)))(state, params, actions)
-
-
-def plain_model(params, i, solver) -> mujoco.MjModel:
-    """Native model of task ``i`` by attribute writes (independent of walker_native's builder)."""
-    model = load_mj_model(**solver)
-    model.body_mass[:] *= np.asarray(params.body_mass[i], np.float64)
-    model.body_inertia[:] *= np.asarray(params.body_inertia[i], np.float64)
-    model.geom_friction[:] *= np.asarray(params.geom_friction[i], np.float64)
-    model.dof_damping[:] *= np.asarray(params.dof_damping[i], np.float64)
-    return model
 
 
 def mj_step_rollout(model, state, i, actions, frame_skip, round_f32):
@@ -85,10 +60,7 @@ def mj_step_rollout(model, state, i, actions, frame_skip, round_f32):
 
 @pytest.fixture(scope="module")
 def tasks():
-    params = concat(NATIVE.task_params(jnp.arange(N_SAMPLED)), NATIVE.corner_params(CORNER_SIGNS))
-    n = N_SAMPLED + len(CORNER_SIGNS)
-    state, _ = jax.vmap(NATIVE.reset)(jax.random.split(jax.random.PRNGKey(1), n), params)
-    actions = jax.random.uniform(jax.random.PRNGKey(2), (n, HORIZON, 6), minval=-1.0, maxval=1.0)
+    params, state, _, actions = sampled_and_corner_tasks(NATIVE)
     return params, state, actions
 
 
@@ -113,7 +85,7 @@ def test_matches_mj_step(tasks, native_fast):
         [native_fast.state.qpos, native_fast.state.qvel, native_fast.state.qacc_warmstart], -1
     )
     for i in range(actions.shape[0]):
-        model = plain_model(params, i, solver)
+        model = scaled_model(take(params, i), **solver)
         exact = mj_step_rollout(model, state, i, np.asarray(actions[i]), NATIVE.frame_skip, True)
         np.testing.assert_array_equal(got[i, :, :18], exact[:, :18])
         np.testing.assert_allclose(got[i, :, 18:], exact[:, 18:], rtol=1e-6, atol=1e-5)
@@ -125,8 +97,8 @@ def test_matches_mj_step(tasks, native_fast):
 @pytest.mark.skipif(os.environ.get("MWCNP_SLOW_TESTS") != "1",
                     reason="a second MJX compile (~12 s on 2 cores); MWCNP_SLOW_TESTS=1 runs it")
 def test_converged_solver_matches_mjx(tasks):
-    native = batched_rollouts(WalkerEnv(backend="mujoco", **CONVERGED), *tasks)
-    mjx = batched_rollouts(WalkerEnv(backend="mjx", **CONVERGED), *tasks)
+    native = batched_rollouts(WalkerEnv(backend="mujoco", **CONVERGED_SOLVER), *tasks)
+    mjx = batched_rollouts(WalkerEnv(backend="mjx", **CONVERGED_SOLVER), *tasks)
     np.testing.assert_allclose(native.state.qpos, mjx.state.qpos, rtol=0, atol=CONVERGED_TOL["qpos"])
     np.testing.assert_allclose(native.state.qvel, mjx.state.qvel, rtol=0, atol=CONVERGED_TOL["qvel"])
     np.testing.assert_allclose(native.reward, mjx.reward, rtol=0, atol=CONVERGED_TOL["qpos"] / NATIVE.dt)
@@ -219,7 +191,7 @@ def test_task_models_and_cache():
     np.testing.assert_allclose(m.body_mass, nominal.body_mass * params.body_mass[1], rtol=1e-12)
     np.testing.assert_allclose(m.geom_friction, nominal.geom_friction * params.geom_friction[1], rtol=1e-12)
     np.testing.assert_array_equal(m.body_invweight0, nominal.body_invweight0)  # stale
-    ref = plain_model(params, 1, {})
+    ref = scaled_model(take(params, 1))
     mujoco.mj_setConst(ref, mujoco.MjData(ref))
     np.testing.assert_allclose(m.body_subtreemass, ref.body_subtreemass, rtol=1e-12)
     recompute = walker_native.NativeWalker(invweight="recompute", nthread=1).task_model(flat[1])
