@@ -35,6 +35,9 @@ class RunOptions:
     """Meta-iterations per jitted chunk (one dataset shard and checkpoint per chunk)."""
     prng_impl: str = "rbg"
     """JAX PRNG for the run: rbg compiles several times faster than threefry on a CPU."""
+    reuse_training_from: Path | None = None
+    """A finished run folder of this config (eval.* may differ): evaluate its meta-policy and CNP
+    instead of training them."""
 
     def __post_init__(self):
         if self.seeds <= 0:

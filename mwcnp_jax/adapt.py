@@ -40,11 +40,15 @@ class EvalConfig:
     n_eval_rollouts: int = 25
     n_seeds: int = 5
     n_kept_imagined: int = 3  # imagined rollouts returned for plotting
+    imagination_noise: float = 1.0
+    """Scale of the CNP's predicted std in imagined steps: 1 samples it (the paper), 0 follows the mean."""
 
     def __post_init__(self):
         for name in ("n_adaptation_rollouts", "n_eval_rollouts", "n_seeds"):
             if getattr(self, name) <= 0:
                 raise ValueError(f"eval.{name} must be positive, got {getattr(self, name)}")
+        if not self.imagination_noise >= 0:
+            raise ValueError(f"eval.imagination_noise must be >= 0, got {self.imagination_noise}")
         if self.n_adaptation_rollouts < 2:
             raise ValueError("eval.n_adaptation_rollouts must be at least 2 (1 real + imagined)")
 
@@ -111,7 +115,8 @@ class Evaluator:
         one_real = first_transitions(jax.tree_util.tree_map(lambda x: x[:1], real), self.n_context_transitions)
 
         latent = cnp.latent(cnp_model, as_context(one_real))
-        sample = lambda k, obs, action: cnp.sample_transition(cnp_model, latent, k, obs, action)
+        sample = lambda k, obs, action: cnp.sample_transition(
+            cnp_model, latent, k, obs, action, self.eval_cfg.imagination_noise)
         initial_obs = one_real.obs[0, 0]
         imagined = jax.vmap(lambda k: imagined_rollout(env, sample, act, k, initial_obs))(
             jax.random.split(imagine_key, n - 1)

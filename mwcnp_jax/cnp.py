@@ -81,6 +81,12 @@ class Normalizer:
     delta_mean: jax.Array
     delta_std: jax.Array
 
+    @classmethod
+    def identity(cls, obs_dim: int, act_dim: int) -> "Normalizer":
+        """Zero means and unit scales (a placeholder of the right shapes, e.g. to restore into)."""
+        z, o = jnp.zeros, jnp.ones
+        return cls(z(obs_dim), o(obs_dim), z(act_dim), o(act_dim), z(obs_dim), o(obs_dim))
+
 
 @struct.dataclass
 class CNPModel:
@@ -191,12 +197,16 @@ class CNP:
         mean, std = self.predict(model, latent, obs, action)
         return mean + std * jax.random.normal(key, mean.shape, mean.dtype)
 
-    def sample_transition(self, model: CNPModel, latent, key, obs, action):
-        """A sampled next observation and the predicted termination -> ``(next_obs, done)``."""
+    def sample_transition(self, model: CNPModel, latent, key, obs, action, noise_scale=1.0):
+        """A sampled next observation and the predicted termination -> ``(next_obs, done)``.
+
+        ``noise_scale`` scales the predicted standard deviation: 1 samples the predicted
+        Gaussian, 0 returns its mean.
+        """
         norm = model.normalizer
         mu, sigma, done_logit = self._standardised_prediction(model, latent, obs, action)
         noise = jax.random.normal(key, mu.shape, mu.dtype)
-        next_obs = obs + norm.delta_mean + norm.delta_std * (mu + sigma * noise)
+        next_obs = obs + norm.delta_mean + norm.delta_std * (mu + noise_scale * sigma * noise)
         return next_obs, jax.nn.sigmoid(done_logit) > self.cfg.termination_threshold
 
     def task_losses(self, model: CNPModel, context: ContextBatch, target: ContextBatch,

@@ -6,6 +6,8 @@
     logs/run.log           human-readable log;  logs/meta_train.jsonl, logs/cnp.jsonl  metrics
     dataset/               the offline dataset (see mwcnp_jax.data)
     checkpoints/           meta.ckpt, cnp.ckpt (latest of each stage, with its progress)
+                           (dataset and checkpoints are not written by an evaluation-only run,
+                           ``reuse_training_from``)
     results.json           the results contract;  results.md  the table beside the paper
     figures/*.png          the figures
 
@@ -30,7 +32,7 @@ from tqdm.auto import tqdm
 
 from mwcnp_jax.adapt import EvalConfig, Evaluator, TaskEvaluation
 from mwcnp_jax.checkpoint import load_checkpoint, save_checkpoint
-from mwcnp_jax.cnp import CNP, CNPConfig, CNPTrainer, fit_normalizer, to_device_dataset
+from mwcnp_jax.cnp import CNP, CNPConfig, CNPTrainer, Normalizer, fit_normalizer, to_device_dataset
 from mwcnp_jax.data import DatasetWriter, load_dataset
 from mwcnp_jax.envs.base import Environment
 from mwcnp_jax.io import atomic_write_json, atomic_write_text, read_json
@@ -186,6 +188,15 @@ def dataset_dir(out: Path, seeds: tuple[int, ...], index: int) -> Path:
     return out / "dataset" if len(seeds) == 1 else out / "dataset" / f"seed_{seeds[index]}"
 
 
+def _initial_meta_state(trainer: MetaTrainer, seeds: tuple[int, ...]):
+    return seed_map(trainer.init, len(seeds))(fold_all(seed_keys(seeds, 0), 0))
+
+
+def _initial_cnp_state(trainer: CNPTrainer, seeds: tuple[int, ...], normalizers: Normalizer):
+    """``normalizers`` with a leading ``[seeds]`` axis."""
+    return seed_map(trainer.init, len(seeds))(fold_all(seed_keys(seeds, 1), 0), normalizers)
+
+
 def meta_train_stage(env: Environment, norml_cfg: NormlConfig, out: Path, seeds: tuple[int, ...],
                      chunk_iterations: int, mesh=None):
     """Meta-train one NoRML agent per seed, logging every task batch to its dataset.
@@ -196,7 +207,7 @@ def meta_train_stage(env: Environment, norml_cfg: NormlConfig, out: Path, seeds:
     trainer = MetaTrainer(env, norml_cfg, mesh)
     root_keys = seed_keys(seeds, 0)
     n_chunks = norml_cfg.n_iterations // chunk_iterations
-    state = seed_map(trainer.init, n_seeds)(fold_all(root_keys, 0))
+    state = _initial_meta_state(trainer, seeds)
     ckpt_path = out / "checkpoints" / "meta.ckpt"
     history: list[dict] = []
     done_chunks = 0
@@ -269,7 +280,7 @@ def cnp_stage(env: Environment, cnp_cfg: CNPConfig, out: Path, seeds: tuple[int,
         _load_cnp_data(env, cnp_cfg, dataset_dir(out, seeds, i)) for i in range(n_seeds))))
     trainer = CNPTrainer(CNP(env.obs_dim, env.act_dim, cnp_cfg), mesh)
     root_keys = seed_keys(seeds, 1)
-    state = seed_map(trainer.init, n_seeds)(fold_all(root_keys, 0), normalizers)
+    state = _initial_cnp_state(trainer, seeds, normalizers)
     ckpt_path = out / "checkpoints" / "cnp.ckpt"
     n_chunks = cnp_cfg.n_steps // cnp_cfg.steps_per_chunk
     done_chunks, history = 0, []
@@ -329,6 +340,52 @@ def evaluate_stage(env: Environment, norml_cfg: NormlConfig, cnp_cfg: CNPConfig,
     return results
 
 
+EVALUATION_ONLY_FIELDS = ("eval", "reuse_training_from")
+
+
+def _training_fields(record: dict) -> dict:
+    """A config record without its evaluation-only fields, one level flattened (``"cnp.n_steps"``)."""
+    flat = {}
+    for name, value in record.items():
+        if name in EVALUATION_ONLY_FIELDS:
+            continue
+        if isinstance(value, dict):
+            flat.update({f"{name}.{field}": v for field, v in value.items()})
+        else:
+            flat[name] = value
+    return flat
+
+
+def _finished_checkpoint(path: Path, template, n_chunks: int, stage: str):
+    state, meta = load_checkpoint(path, template)
+    if meta.get("chunks_done") != n_chunks:
+        raise RunFolderError(f"{stage} in {path.parent.parent} is not finished "
+                             f"({meta.get('chunks_done')} of {n_chunks} chunks)")
+    return state, meta
+
+
+def load_trained(src: Path, cfg, seeds: tuple[int, ...]):
+    """The meta-policy and CNP of the finished run in ``src``, whose config must be ``cfg``'s but
+    for the evaluation-only fields -> ``(meta params [seeds], CNP models [seeds], CNP history)``."""
+    if Path(cfg.out).resolve() == src.resolve():
+        raise RunFolderError("--reuse-training-from must name another folder than --out")
+    saved = _training_fields(read_json(src / "config.json", "run config"))
+    wanted = _training_fields(config_record(cfg))
+    differing = sorted(k for k in saved.keys() | wanted.keys() if saved.get(k) != wanted.get(k))
+    if differing:
+        raise RunFolderError(f"run {src} was trained with another config ({', '.join(differing)} "
+                             "differ); only eval.* may change")
+    meta_template = _initial_meta_state(MetaTrainer(cfg.env, cfg.norml), seeds)
+    meta_state, _ = _finished_checkpoint(src / "checkpoints" / "meta.ckpt", meta_template,
+                                         cfg.norml.n_iterations // cfg.meta_chunk_iterations, "meta-training")
+    identity = Normalizer.identity(cfg.env.obs_dim, cfg.env.act_dim)
+    cnp_trainer = CNPTrainer(CNP(cfg.env.obs_dim, cfg.env.act_dim, cfg.cnp))
+    cnp_template = _initial_cnp_state(cnp_trainer, seeds, stack_trees([identity] * len(seeds)))
+    cnp_state, cnp_meta = _finished_checkpoint(src / "checkpoints" / "cnp.ckpt", cnp_template,
+                                               cfg.cnp.n_steps // cfg.cnp.steps_per_chunk, "CNP training")
+    return meta_state.params, cnp_state.model, cnp_meta["history"]
+
+
 def validate_config(cfg, spec: ExperimentSpec) -> None:
     """Refuse settings that cannot work, before any work is done."""
     batch_size = 2 * cfg.norml.logged_rollouts_per_phase * cfg.env.horizon
@@ -351,24 +408,33 @@ def run_experiment(cfg, spec: ExperimentSpec) -> dict:
     """Run (or resume) the whole protocol for ``cfg`` -> the results record also saved to disk.
 
     ``cfg`` is an experiment config with fields ``out, seed, seeds, overwrite, env, norml, cnp,
-    eval, meta_chunk_iterations``. Seeds ``seed .. seed + seeds - 1`` train together (vmapped);
-    with several devices the task axes are sharded over all of them.
+    eval, meta_chunk_iterations, reuse_training_from``. Seeds ``seed .. seed + seeds - 1`` train
+    together (vmapped); with several devices the task axes are sharded over all of them. With
+    ``reuse_training_from`` set the training stages do not run: the meta-policy and CNP of that
+    finished run are evaluated under ``cfg.eval``.
     """
     validate_config(cfg, spec)
     out = Path(cfg.out)
+    seeds = tuple(range(cfg.seed, cfg.seed + cfg.seeds))
+    seconds = {}
+    start = time.perf_counter()
+    if cfg.reuse_training_from is not None:  # before the run folder is made: a refusal writes nothing
+        meta_params, cnp_model, cnp_history = load_trained(Path(cfg.reuse_training_from), cfg, seeds)
+        seconds["load_trained"] = time.perf_counter() - start
     resuming = prepare_run_folder(out, cfg, cfg.overwrite)
     _setup_logging(out)
     log.info("%s run in %s (%s)", cfg.env.name, out, "resuming" if resuming else "new")
-    seeds = tuple(range(cfg.seed, cfg.seed + cfg.seeds))
     mesh = batch_mesh()
     log.info("seeds %s on %d device(s): %s", seeds, jax.device_count(), jax.devices())
-    seconds = {}
-    start = time.perf_counter()
-    meta_params = meta_train_stage(cfg.env, cfg.norml, out, seeds, cfg.meta_chunk_iterations, mesh)
-    seconds["meta_train"] = time.perf_counter() - start
-    start = time.perf_counter()
-    cnp_model, cnp_history = cnp_stage(cfg.env, cfg.cnp, out, seeds, mesh)
-    seconds["cnp_train"] = time.perf_counter() - start
+    if cfg.reuse_training_from is not None:
+        log.info("evaluating the meta-policy and CNP trained in %s", cfg.reuse_training_from)
+    else:
+        start = time.perf_counter()
+        meta_params = meta_train_stage(cfg.env, cfg.norml, out, seeds, cfg.meta_chunk_iterations, mesh)
+        seconds["meta_train"] = time.perf_counter() - start
+        start = time.perf_counter()
+        cnp_model, cnp_history = cnp_stage(cfg.env, cfg.cnp, out, seeds, mesh)
+        seconds["cnp_train"] = time.perf_counter() - start
     start = time.perf_counter()
     evaluations = evaluate_stage(cfg.env, cfg.norml, cfg.cnp, cfg.eval, meta_params, cnp_model,
                                  spec.settings, seeds, mesh)

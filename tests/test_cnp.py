@@ -107,3 +107,19 @@ def test_bfloat16_compute_keeps_float32_parameters_and_losses(cnp_data):
     np.testing.assert_allclose([nll16, bce16], [nll32, bce32], rtol=0.05)
     grads = jax.grad(bf16.loss)(model, batch)
     assert all(g.dtype == jnp.float32 for g in jax.tree_util.tree_leaves(grads.net))
+
+
+def test_noise_scale_zero_follows_the_predicted_mean_and_one_samples_around_it(cnp_data):
+    normalizer, _, _ = cnp_data
+    cnp = CNP(2, 2, CFG)
+    model = cnp.init(jax.random.PRNGKey(0), normalizer)
+    latent = jnp.linspace(-1.0, 1.0, CFG.latent_dim)
+    obs, action = jnp.ones((64, 2)), jnp.zeros((64, 2))
+    mean, std = cnp.predict(model, latent, obs, action)
+    keys = jax.random.split(jax.random.PRNGKey(1), 64)
+    sample = jax.vmap(lambda k, o, a, s: cnp.sample_transition(model, latent, k, o, a, s)[0],
+                      in_axes=(0, 0, 0, None))
+    np.testing.assert_allclose(sample(keys, obs, action, 0.0), mean, rtol=1e-6, atol=1e-6)
+    z = (sample(keys, obs, action, 1.0) - mean) / std
+    assert 0.5 < float(jnp.std(z)) < 1.5  # unit-scale noise around the mean
+    np.testing.assert_allclose(sample(keys, obs, action, 0.5) - mean, 0.5 * z * std, rtol=1e-4, atol=1e-5)

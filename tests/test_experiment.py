@@ -77,11 +77,40 @@ def test_killed_run_resumes_to_the_same_results(finished_run, tmp_path):
     assert rows(out) == rows(finished_run)
 
 
+def test_evaluation_only_run_reuses_the_trained_models(finished_run, tmp_path):
+    out = tmp_path / "mean_imagination"
+    result = run_point([*TINY, "--out", str(out), "--reuse-training-from", str(finished_run),
+                        "--eval.imagination-noise", "0"])
+    assert result.returncode == 0, result.stderr[-3000:]
+    per_task = lambda p: {row["method"]: row["per_task"]
+                          for row in json.loads((p / "results.json").read_text())["rows"]}
+    trained, reused = per_task(finished_run), per_task(out)
+    for method in ("PRE", "NORML-1", "ORACLE", "OFFSET"):  # same models, same evaluation keys
+        assert reused[method] == trained[method], method
+    assert reused["MWCNP"] != trained["MWCNP"]  # imagined with the mean instead of samples
+    assert not (out / "dataset").exists() and not (out / "checkpoints").exists()
+    assert "load_trained" in json.loads((out / "results.json").read_text())["stage_seconds"]
+    assert json.loads((out / "config.json").read_text())["reuse_training_from"] == str(finished_run)
+
+
+@pytest.mark.parametrize("args, message", [
+    (["--cnp.n-steps", "50"], "cnp.n_steps differ"),
+    (["--seeds", "2"], "seeds differ"),
+])
+def test_evaluation_only_run_refuses_another_training_config(finished_run, tmp_path, args, message):
+    out = tmp_path / "other"
+    result = run_point([*TINY, "--out", str(out), "--reuse-training-from", str(finished_run), *args])
+    assert result.returncode == 1
+    assert message in result.stderr and "Traceback" not in result.stderr
+    assert not out.exists()
+
+
 @pytest.mark.parametrize("args, message", [
     (["--preset", "nope"], "unknown preset 'nope'"),
     (["--norml.tasks-per-iteration", "0"], "tasks_per_iteration must be positive"),
     (["--norml.n-iterations", "30", "--meta-chunk-iterations", "20"], "not a multiple of meta_chunk_iterations"),
     (["--prng-impl", "xorshift"], "unknown PRNG implementation"),
+    (["--eval.imagination-noise", "-1"], "imagination_noise must be >= 0"),
 ])
 def test_bad_input_gets_one_line_error(tmp_path, args, message):
     result = run_point([*TINY, "--out", str(tmp_path / "bad"), *args])
