@@ -197,6 +197,39 @@ def _initial_cnp_state(trainer: CNPTrainer, seeds: tuple[int, ...], normalizers:
     return seed_map(trainer.init, len(seeds))(fold_all(seed_keys(seeds, 1), 0), normalizers)
 
 
+def _resume(ckpt_path: Path, state, n_chunks: int, stage: str):
+    """A stage's checkpoint restored into ``state``'s structure, if it exists
+    -> ``(state, chunks done, history)``."""
+    if not ckpt_path.exists():
+        return state, 0, []
+    state, meta = load_checkpoint(ckpt_path, state)
+    log.info("%s: resuming after chunk %d of %d", stage, meta["chunks_done"], n_chunks)
+    return state, meta["chunks_done"], meta["history"]
+
+
+def _run_chunks(stage: str, ckpt_path: Path, jsonl_path: Path, state, history: list[dict],
+                chunks: range, units_per_chunk: int, unit: str, run_chunk, postfix):
+    """Run a stage's remaining ``chunks`` under one progress bar -> the last state.
+
+    ``run_chunk(state, chunk) -> (state, host_state, row)``; after each chunk ``row`` joins
+    ``history``, and the checkpoint (``host_state`` with the progress) and the jsonl log are
+    rewritten. ``postfix(row)`` is the bar's postfix dict.
+    """
+    n_chunks = chunks.stop
+    bar = tqdm(total=n_chunks * units_per_chunk, initial=chunks.start * units_per_chunk,
+               desc=stage, unit=unit, dynamic_ncols=True)
+    for chunk in chunks:
+        state, host_state, row = run_chunk(state, chunk)
+        history.append(row)
+        save_checkpoint(ckpt_path, host_state, {"chunks_done": chunk + 1, "history": history})
+        _write_jsonl(jsonl_path, history)
+        log.info("%s chunk %d: %s", stage, chunk, row)
+        bar.update(units_per_chunk)
+        bar.set_postfix(postfix(row))
+    bar.close()
+    return state
+
+
 def meta_train_stage(env: Environment, norml_cfg: NormlConfig, out: Path, seeds: tuple[int, ...],
                      chunk_iterations: int, mesh=None):
     """Meta-train one NoRML agent per seed, logging every task batch to its dataset.
@@ -207,14 +240,9 @@ def meta_train_stage(env: Environment, norml_cfg: NormlConfig, out: Path, seeds:
     trainer = MetaTrainer(env, norml_cfg, mesh)
     root_keys = seed_keys(seeds, 0)
     n_chunks = norml_cfg.n_iterations // chunk_iterations
-    state = _initial_meta_state(trainer, seeds)
     ckpt_path = out / "checkpoints" / "meta.ckpt"
-    history: list[dict] = []
-    done_chunks = 0
-    if ckpt_path.exists():
-        state, meta = load_checkpoint(ckpt_path, state)
-        done_chunks, history = meta["chunks_done"], meta["history"]
-        log.info("meta-train: resuming after chunk %d of %d", done_chunks, n_chunks)
+    state, done_chunks, history = _resume(ckpt_path, _initial_meta_state(trainer, seeds), n_chunks,
+                                          "meta-train")
     writers = [
         DatasetWriter(dataset_dir(out, seeds, i), env_name=env.name, obs_dim=env.obs_dim,
                       act_dim=env.act_dim, horizon=env.horizon,
@@ -225,25 +253,22 @@ def meta_train_stage(env: Environment, norml_cfg: NormlConfig, out: Path, seeds:
         return state.params
     for writer in writers:
         writer.truncate(done_chunks)
-    run_chunk = jax.jit(seed_map(lambda s, k: trainer.run(s, k, chunk_iterations), n_seeds))
+    run = jax.jit(seed_map(lambda s, k: trainer.run(s, k, chunk_iterations), n_seeds))
     descriptor_table = np.asarray(env.describe_tasks(env.task_params(jnp.arange(env.n_tasks))), np.float32)
-    bar = tqdm(total=norml_cfg.n_iterations, initial=done_chunks * chunk_iterations,
-               desc="meta-train", unit="it", dynamic_ncols=True)
-    for chunk in range(done_chunks, n_chunks):
-        state, metrics, batch_log = run_chunk(state, fold_all(root_keys, chunk + 1))
+
+    def run_chunk(state, chunk):
+        state, metrics, batch_log = run(state, fold_all(root_keys, chunk + 1))
         # log leaves [seeds, iterations, tasks, ...]
         metrics, batch_log, host_state = to_host((metrics, batch_log, state))
         _check_skipped("meta-train", metrics, chunk)
-        first = chunk * chunk_iterations
         for i, writer in enumerate(writers):
-            _append_log(writer, descriptor_table, jax.tree_util.tree_map(lambda x: x[i], batch_log), first)
-        history.append(_chunk_summary(metrics, chunk))
-        save_checkpoint(ckpt_path, host_state, {"chunks_done": chunk + 1, "history": history})
-        _write_jsonl(out / "logs" / "meta_train.jsonl", history)
-        log.info("meta-train chunk %d: %s", chunk, history[-1])
-        bar.update(chunk_iterations)
-        bar.set_postfix(post=f"{history[-1]['post_update_return']:.2f}")
-    bar.close()
+            _append_log(writer, descriptor_table, jax.tree_util.tree_map(lambda x: x[i], batch_log),
+                        chunk * chunk_iterations)
+        return state, host_state, _chunk_summary(metrics, chunk)
+
+    state = _run_chunks("meta-train", ckpt_path, out / "logs" / "meta_train.jsonl", state, history,
+                        range(done_chunks, n_chunks), chunk_iterations, "it", run_chunk,
+                        lambda row: {"post": f"{row['post_update_return']:.2f}"})
     for writer in writers:
         writer.finish()
     return state.params
@@ -280,15 +305,11 @@ def cnp_stage(env: Environment, cnp_cfg: CNPConfig, out: Path, seeds: tuple[int,
         _load_cnp_data(env, cnp_cfg, dataset_dir(out, seeds, i)) for i in range(n_seeds))))
     trainer = CNPTrainer(CNP(env.obs_dim, env.act_dim, cnp_cfg), mesh)
     root_keys = seed_keys(seeds, 1)
-    state = _initial_cnp_state(trainer, seeds, normalizers)
     ckpt_path = out / "checkpoints" / "cnp.ckpt"
     n_chunks = cnp_cfg.n_steps // cnp_cfg.steps_per_chunk
-    done_chunks, history = 0, []
-    if ckpt_path.exists():
-        state, meta = load_checkpoint(ckpt_path, state)
-        done_chunks, history = meta["chunks_done"], meta["history"]
-        log.info("cnp: resuming after chunk %d of %d", done_chunks, n_chunks)
-    run_chunk = jax.jit(seed_map(lambda s, k, d: trainer.run(s, k, d, cnp_cfg.steps_per_chunk), n_seeds))
+    state, done_chunks, history = _resume(ckpt_path, _initial_cnp_state(trainer, seeds, normalizers),
+                                          n_chunks, "cnp")
+    run = jax.jit(seed_map(lambda s, k, d: trainer.run(s, k, d, cnp_cfg.steps_per_chunk), n_seeds))
     validate = jax.jit(seed_map(trainer.validation_losses, n_seeds))
     val_keys = fold_all(root_keys, 10**6)
 
@@ -296,23 +317,19 @@ def cnp_stage(env: Environment, cnp_cfg: CNPConfig, out: Path, seeds: tuple[int,
         nll, bce = to_host(validate(model, val_keys, val_data))
         return {"validation_nll": float(np.mean(nll)), "validation_termination_bce": float(np.mean(bce))}
 
-    if not history:
-        history.append({"step": 0, **validation_row(state.model)})
-    bar = tqdm(total=cnp_cfg.n_steps, initial=done_chunks * cnp_cfg.steps_per_chunk,
-               desc="cnp", unit="step", dynamic_ncols=True)
-    for chunk in range(done_chunks, n_chunks):
-        state, metrics = run_chunk(state, fold_all(root_keys, chunk + 1), train_data)
+    def run_chunk(state, chunk):
+        state, metrics = run(state, fold_all(root_keys, chunk + 1), train_data)
         metrics, host_state = to_host((metrics, state))
         _check_skipped("cnp", metrics, chunk)
         row = _chunk_summary(metrics, chunk)
         row.update(step=int(np.max(host_state.step)), **validation_row(state.model))
-        history.append(row)
-        save_checkpoint(ckpt_path, host_state, {"chunks_done": chunk + 1, "history": history})
-        _write_jsonl(out / "logs" / "cnp.jsonl", history)
-        log.info("cnp chunk %d: %s", chunk, row)
-        bar.update(cnp_cfg.steps_per_chunk)
-        bar.set_postfix(val_nll=f"{row['validation_nll']:.3f}")
-    bar.close()
+        return state, host_state, row
+
+    if not history:
+        history.append({"step": 0, **validation_row(state.model)})
+    state = _run_chunks("cnp", ckpt_path, out / "logs" / "cnp.jsonl", state, history,
+                        range(done_chunks, n_chunks), cnp_cfg.steps_per_chunk, "step", run_chunk,
+                        lambda row: {"val_nll": f"{row['validation_nll']:.3f}"})
     return state.model, history
 
 

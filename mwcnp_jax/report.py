@@ -6,7 +6,10 @@ n_train_seeds, per_train_seed_mean, mean_ci95}``. ``n_seeds`` counts every (trai
 evaluation seed) pair; ``per_task`` is the metric of every target task averaged over them, in task
 order; mean, std and median are taken over ``per_task``; ``frac_worse_than_pre`` counts cases whose
 adapted policy scored worse than the unadapted meta-policy; ``mean_ci95`` is the 95% Student-t
-interval of the mean over independent training seeds (``null`` for one seed).
+interval of the mean over independent training seeds (``null`` for one seed). ``paired`` holds
+``{setting, a, b, mean, ci95, frac_tasks_better, n_tasks}``: the per-task difference ``a - b``
+of two methods (MWCNP against NORML-1 and ORACLE), whose cases share the real rollout and the
+evaluation noise, with a 95% Student-t interval over the target tasks.
 """
 
 from __future__ import annotations
@@ -41,12 +44,41 @@ def merge_seeds(evaluation):
     return jax.tree_util.tree_map(merge, evaluation)
 
 
-def mean_ci95(per_seed: np.ndarray) -> list[float] | None:
-    """95% Student-t interval of the mean of independent per-seed values (None for one seed)."""
-    if len(per_seed) < 2:
+def mean_ci95(values: np.ndarray) -> list[float] | None:
+    """95% Student-t interval of the mean of independent values ``[n]`` (None for one value)."""
+    values = np.asarray(values, np.float64)
+    if len(values) < 2:
         return None
-    half = scipy_stats.t.ppf(0.975, len(per_seed) - 1) * per_seed.std(ddof=1) / np.sqrt(len(per_seed))
-    return [float(per_seed.mean() - half), float(per_seed.mean() + half)]
+    half = scipy_stats.t.ppf(0.975, len(values) - 1) * values.std(ddof=1) / np.sqrt(len(values))
+    return [float(values.mean() - half), float(values.mean() + half)]
+
+
+def paired_difference(a, b, metric: str) -> dict:
+    """``a - b`` of two methods' (or runs') ``per_task [tasks]`` values on the same target tasks
+    -> ``{mean, ci95, frac_tasks_better, n_tasks}``; "better" is lower for a loss metric."""
+    difference = np.asarray(a, np.float64) - np.asarray(b, np.float64)
+    better = difference < 0 if metric == "post_update_loss" else difference > 0
+    return {"mean": float(difference.mean()), "ci95": mean_ci95(difference),
+            "frac_tasks_better": float(np.mean(better)), "n_tasks": int(len(difference))}
+
+
+def format_paired(name: str, paired: dict) -> str:
+    ci = paired["ci95"]
+    ci_text = "" if ci is None else f" [{ci[0]:+.2f}, {ci[1]:+.2f}]"
+    return f"{name} {paired['mean']:+.2f}{ci_text}, better on {100 * paired['frac_tasks_better']:.0f}% of tasks"
+
+
+PAIRED_METHODS = (("MWCNP", "NORML-1"), ("MWCNP", "ORACLE"))
+
+
+def paired_rows(record: dict) -> list[dict]:
+    """The paired differences ``PAIRED_METHODS`` of every setting of a results record."""
+    per_task = {(row["setting"], row["method"]): row["per_task"] for row in record["rows"]}
+    settings = dict.fromkeys(row["setting"] for row in record["rows"])
+    return [{"setting": setting, "a": a, "b": b,
+             **paired_difference(per_task[setting, a], per_task[setting, b], record["metric"])}
+            for setting in settings for a, b in PAIRED_METHODS
+            if (setting, a) in per_task and (setting, b) in per_task]
 
 
 def results_record(env, spec, evaluations: dict, cnp_history: list) -> dict:
@@ -82,7 +114,7 @@ def results_record(env, spec, evaluations: dict, cnp_history: list) -> dict:
         }
         for setting in spec.settings
     }
-    return {
+    record = {
         "env": env.name,
         "metric": spec.metric,
         "episode_length_per_task": lengths,
@@ -91,6 +123,8 @@ def results_record(env, spec, evaluations: dict, cnp_history: list) -> dict:
         "paper": spec.paper,
         "cnp_validation_nll": [h["validation_nll"] for h in cnp_history],
     }
+    record["paired"] = paired_rows(record)
+    return record
 
 
 def markdown_table(record: dict, spec) -> str:
@@ -120,6 +154,12 @@ def markdown_table(record: dict, spec) -> str:
         lines += ["", f"Episode length under the meta-policy ({setting}): real {real.mean():.1f}, "
                       f"hallucinated {imagined.mean():.1f} (mean over target tasks; "
                       f"per-task mean absolute gap {np.abs(real - imagined).mean():.1f})"]
+    by_setting: dict[str, list[str]] = {}
+    for paired in record.get("paired", []):
+        by_setting.setdefault(paired["setting"], []).append(format_paired(f"{paired['a']} - {paired['b']}", paired))
+    for setting, texts in by_setting.items():
+        lines += ["", f"Paired over the target tasks ({setting}; same real rollout and evaluation noise, "
+                      f"95% Student-t interval over tasks): " + "; ".join(texts)]
     if "stage_seconds" in record:
         lines += ["", "Wall time per stage (s): " + ", ".join(
             f"{k} {v:.1f}" for k, v in record["stage_seconds"].items())]
