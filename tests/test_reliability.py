@@ -48,7 +48,7 @@ CASES = [
 
 @pytest.mark.parametrize("main, argv, message", CASES, ids=[" ".join(c[1][-2:]) for c in CASES])
 def test_bad_command_line(capsys, tmp_path, main, argv, message):
-    code, err = run_cli(capsys, main, [*argv, "--out", str(tmp_path / "run")] if main is point.main else argv)
+    code, err = run_cli(capsys, main, [*argv, "--out", str(tmp_path / "run")])
     assert code != 0
     assert len(err) == 1 and err[0].startswith("error: ") and message in err[0], err
     assert not (tmp_path / "run").exists()
