@@ -33,6 +33,8 @@ from mwcnp_jax.envs.walker import WalkerEnv, WalkerParams, WalkerState, invweigh
 from walker_helpers import (CONVERGED_SOLVER, CONVERGED_TOL, HORIZON, N_SAMPLED, sampled_and_corner_tasks,
                             scaled_model, scan_rollout, take)
 
+# Measured on the 2-core CPU (jax 0.10.2, mujoco-mjx 3.17.0): median 1.6e-3 / 0.16, worst step
+# 0.13 / 10.5 (qpos / qvel); the bounds leave about 2-3x.
 FAST_MEDIAN_TOL = {"qpos": 5e-3, "qvel": 0.5}
 FAST_MAX_TOL = {"qpos": 0.3, "qvel": 25.0}
 
