@@ -16,7 +16,7 @@ from typing import Sequence
 
 from experiments.cli import fail
 from mwcnp_jax.io import FileFormatError, read_json
-from mwcnp_jax.report import format_paired, paired_difference
+from mwcnp_jax.report import format_paired, paired_difference, per_task_by_row
 
 
 def _record(run: Path) -> dict:
@@ -31,8 +31,7 @@ def compare(run_a: Path, run_b: Path) -> list[str]:
     a, b = _record(run_a), _record(run_b)
     if a["metric"] != b["metric"] or a["target_task_ids"] != b["target_task_ids"]:
         raise ValueError(f"{run_a} and {run_b} report other metrics or target tasks; nothing to pair")
-    per_task = lambda record: {(r["setting"], r["method"]): r["per_task"] for r in record["rows"]}
-    rows_a, rows_b = per_task(a), per_task(b)
+    rows_a, rows_b = per_task_by_row(a), per_task_by_row(b)
     lines = []
     for (setting, method), values_a in rows_a.items():
         if (setting, method) in rows_b:

@@ -5,8 +5,9 @@ finished Walker run's meta-policy, and the calibration of its CNP's one-step pre
 
 ``FLAGS`` are the ``python -m experiments.walker`` flags the run was made with (none for the
 default run); the run's config must match them. For each of the first ``--tasks`` target tasks,
-``--rollouts`` real rollouts of the meta-policy; the first conditions the CNP, and as many
-rollouts are imagined from its initial observation with imagination noise ``--noise``. Prints
+the evaluation's adaptation rollouts (``Evaluator.adaptation_rollouts``): ``--rollouts`` real
+rollouts of the meta-policy, the first conditioning the CNP, and one fewer imagined from its
+initial observation with imagination noise ``--noise``. Prints
 the mean episode lengths, how many episodes ended by each cause (height below or above its
 range, torso angle out of range, the CNP's termination head, the horizon) and, teacher-forced
 along the first real rollouts, the mean ``|z|`` of the CNP's one-step predictions per observation
@@ -28,55 +29,46 @@ import numpy as np
 
 from experiments.cli import parse_config, run_main
 from experiments.walker import PRESETS
-from mwcnp_jax.adapt import as_context
+from mwcnp_jax.adapt import Evaluator
 from mwcnp_jax.cnp import CNP
 from mwcnp_jax.envs.walker import ANGLE_RANGE, HEIGHT_RANGE
-from mwcnp_jax.norml import make_networks
 from mwcnp_jax.pipeline import load_trained
-from mwcnp_jax.rollout import Transition, imagined_rollout, real_rollout
+from mwcnp_jax.rollout import Transition
 
 CAUSES = ("height below range", "height above range", "angle out of range", "termination head", "horizon")
 
 
-def end_cause(next_obs: np.ndarray, done: np.ndarray) -> str:
-    """Why one rollout ended: ``next_obs [T, obs_dim]``, ``done [T]`` (masked)."""
-    if not done.any():
-        return "horizon"
-    height, angle = next_obs[np.argmax(done), :2]
-    if height <= HEIGHT_RANGE[0]:
-        return "height below range"
-    if height >= HEIGHT_RANGE[1]:
-        return "height above range"
-    if not ANGLE_RANGE[0] < angle < ANGLE_RANGE[1]:
-        return "angle out of range"
-    return "termination head"
-
-
 def end_causes(rollouts: Transition) -> Counter:
-    """Causes over rollouts with leading axes ``[..., T]``."""
-    next_obs = np.asarray(rollouts.next_obs).reshape(-1, *rollouts.next_obs.shape[-2:])
+    """Why the rollouts ``[..., T]`` ended: a count per entry of :data:`CAUSES`."""
     done = np.asarray(rollouts.done & rollouts.mask).reshape(-1, rollouts.done.shape[-1])
-    return Counter(end_cause(o, d) for o, d in zip(next_obs, done))
+    next_obs = np.asarray(rollouts.next_obs).reshape(*done.shape, -1)
+    last = next_obs[np.arange(len(done)), np.argmax(done, axis=1)]  # the step that ended it
+    height, angle = last[:, 0], last[:, 1]
+    conditions = {  # checked in this order; none of them: the termination head
+        "horizon": ~done.any(1),
+        "height below range": height <= HEIGHT_RANGE[0],
+        "height above range": height >= HEIGHT_RANGE[1],
+        "angle out of range": (angle <= ANGLE_RANGE[0]) | (angle >= ANGLE_RANGE[1]),
+    }
+    cause = np.select(list(conditions.values()), [CAUSES.index(c) for c in conditions],
+                      default=CAUSES.index("termination head"))
+    return Counter({name: int(np.sum(cause == i)) for i, name in enumerate(CAUSES)})
 
 
 def diagnose(cfg, run: Path, n_tasks: int, n_rollouts: int, noise: float) -> dict:
-    """-> ``{real, imagined}`` rollouts ``[tasks, rollouts, T]``, ``z [tasks, T, obs_dim]`` and the
-    head's probability ``p_head [tasks, T]`` on the first real rollouts."""
+    """-> ``real [tasks, n_rollouts, T]`` and ``imagined [tasks, n_rollouts - 1, T]`` rollouts (as
+    the evaluation makes them), ``z [tasks, T, obs_dim]`` and the head's probability
+    ``p_head [tasks, T]`` teacher-forced along each task's first real rollout."""
     env = cfg.env
     meta_params, cnp_model, _ = load_trained(run, cfg, tuple(range(cfg.seed, cfg.seed + cfg.seeds)))
     first = lambda tree: jax.tree_util.tree_map(lambda x: x[0], tree)  # the run's first seed
     meta_params, cnp_model = first(meta_params), first(cnp_model)
     cnp = CNP(env.obs_dim, env.act_dim, cfg.cnp)
-    act = make_networks(env, cfg.norml).act_fn(meta_params.policy)
+    eval_cfg = dataclasses.replace(cfg.eval, n_adaptation_rollouts=n_rollouts, imagination_noise=noise)
+    evaluator = Evaluator(env, cfg.norml, cnp, eval_cfg)
 
     def one_task(params, key):
-        real_key, imagine_key = jax.random.split(key)
-        real = jax.vmap(lambda k: real_rollout(env, params, act, k))(jax.random.split(real_key, n_rollouts))
-        context = jax.tree_util.tree_map(lambda x: x[:1], real)
-        latent = cnp.latent(cnp_model, as_context(context))
-        sample = lambda k, obs, action: cnp.sample_transition(cnp_model, latent, k, obs, action, noise)
-        imagined = jax.vmap(lambda k: imagined_rollout(env, sample, act, k, real.obs[0, 0]))(
-            jax.random.split(imagine_key, n_rollouts))
+        real, _, imagined, latent = evaluator.adaptation_rollouts(meta_params, cnp_model, params, key)
         mean, std = cnp.predict(cnp_model, latent, real.obs[0], real.action[0])
         p_head = cnp.termination_prob(cnp_model, latent, real.obs[0], real.action[0])
         return real, imagined, (mean - real.next_obs[0]) / std, p_head
@@ -110,11 +102,11 @@ def main(argv: Sequence[str] | None = None) -> None:
                                      description=__doc__.split("\n\n")[0])
     parser.add_argument("run", type=Path, help="a finished Walker run folder")
     parser.add_argument("--tasks", type=int, default=10)
-    parser.add_argument("--rollouts", type=int, default=8)
+    parser.add_argument("--rollouts", type=int, default=9, help="real rollouts per task (>= 2)")
     parser.add_argument("--noise", type=float, default=1.0, help="imagination noise scale")
     args = parser.parse_args(own)
-    if args.tasks <= 0 or args.rollouts <= 0 or args.noise < 0:
-        parser.error("--tasks and --rollouts must be positive and --noise non-negative")
+    if args.tasks <= 0 or args.rollouts < 2 or args.noise < 0:
+        parser.error("--tasks must be positive, --rollouts at least 2 and --noise non-negative")
     cfg = parse_config(PRESETS, walker_flags, prog="python -m experiments.walker")
     cfg = dataclasses.replace(cfg, out=args.run / "imagination_diagnostics")  # never written
     run_main(cfg, lambda: print("\n".join(report_lines(

@@ -100,20 +100,20 @@ class Evaluator:
     n_context_transitions: int | jax.Array | None = None
     mesh: Mesh | None = None
 
-    def adapt(self, meta_params: MetaParams, cnp_model: CNPModel, task_params: PyTree, key: jax.Array):
-        """Adapt to one task by every method -> ``(policies [methods], real [T], imagined, lengths)``.
+    def adaptation_rollouts(self, meta_params: MetaParams, cnp_model: CNPModel, task_params: PyTree,
+                            key: jax.Array):
+        """The meta-policy's adaptation data in one task -> ``(real, one_real, imagined, latent)``.
 
-        ``policies`` is the policy params of :data:`METHODS`, stacked on a leading axis. The three
-        adaptation batches are padded to one size so a single inner step is traced for all.
+        ``real [n, T]``: ``n = n_adaptation_rollouts`` real rollouts; ``one_real [1, T]``: the first,
+        its mask cut to the context; ``latent``: the CNP's task latent from ``one_real``;
+        ``imagined [n - 1, T]``: rollouts imagined in the CNP from the real initial observation.
         """
-        env, norml_cfg, cnp = self.env, self.norml_cfg, self.cnp
-        nets = make_networks(env, norml_cfg)
-        act = nets.act_fn(meta_params.policy)
+        env, cnp = self.env, self.cnp
+        act = make_networks(env, self.norml_cfg).act_fn(meta_params.policy)
         real_key, imagine_key = jax.random.split(key)
         n = self.eval_cfg.n_adaptation_rollouts
         real = jax.vmap(lambda k: real_rollout(env, task_params, act, k))(jax.random.split(real_key, n))
         one_real = first_transitions(jax.tree_util.tree_map(lambda x: x[:1], real), self.n_context_transitions)
-
         latent = cnp.latent(cnp_model, as_context(one_real))
         sample = lambda k, obs, action: cnp.sample_transition(
             cnp_model, latent, k, obs, action, self.eval_cfg.imagination_noise)
@@ -121,6 +121,18 @@ class Evaluator:
         imagined = jax.vmap(lambda k: imagined_rollout(env, sample, act, k, initial_obs))(
             jax.random.split(imagine_key, n - 1)
         )
+        return real, one_real, imagined, latent
+
+    def adapt(self, meta_params: MetaParams, cnp_model: CNPModel, task_params: PyTree, key: jax.Array):
+        """Adapt to one task by every method -> ``(policies [methods], real [T], imagined, lengths)``.
+
+        ``policies`` is the policy params of :data:`METHODS`, stacked on a leading axis. The three
+        adaptation batches are padded to one size so a single inner step is traced for all.
+        """
+        env, norml_cfg = self.env, self.norml_cfg
+        nets = make_networks(env, norml_cfg)
+        n = self.eval_cfg.n_adaptation_rollouts
+        real, one_real, imagined, _ = self.adaptation_rollouts(meta_params, cnp_model, task_params, key)
         mixed = jax.tree_util.tree_map(lambda a, b: jnp.concatenate([a, b]), one_real, imagined)
 
         batches = stack_trees([_pad_rollouts(one_real, n), mixed, real])  # NORML-1, MWCNP, ORACLE

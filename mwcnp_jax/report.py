@@ -27,9 +27,18 @@ TABLE_METHODS = ("MWCNP", "NORML-1", "ORACLE", "PRE", "OFFSET")
 ADAPTED_METHODS = ("NORML-1", "MWCNP", "ORACLE")  # the three the paper's figures compare
 
 
+def lower_is_better(metric: str) -> bool:
+    return metric == "post_update_loss"
+
+
 def metric_values(returns: np.ndarray, metric: str) -> np.ndarray:
     """Turn mean returns into the reported metric (the loss is minus the return)."""
-    return -returns if metric == "post_update_loss" else returns
+    return -returns if lower_is_better(metric) else returns
+
+
+def per_task_by_row(record: dict) -> dict[tuple[str, str], list[float]]:
+    """``{(setting, method): per_task}`` of a results record."""
+    return {(row["setting"], row["method"]): row["per_task"] for row in record["rows"]}
 
 
 def merge_seeds(evaluation):
@@ -57,7 +66,7 @@ def paired_difference(a, b, metric: str) -> dict:
     """``a - b`` of two methods' (or runs') ``per_task [tasks]`` values on the same target tasks
     -> ``{mean, ci95, frac_tasks_better, n_tasks}``; "better" is lower for a loss metric."""
     difference = np.asarray(a, np.float64) - np.asarray(b, np.float64)
-    better = difference < 0 if metric == "post_update_loss" else difference > 0
+    better = difference < 0 if lower_is_better(metric) else difference > 0
     return {"mean": float(difference.mean()), "ci95": mean_ci95(difference),
             "frac_tasks_better": float(np.mean(better)), "n_tasks": int(len(difference))}
 
@@ -73,7 +82,7 @@ PAIRED_METHODS = (("MWCNP", "NORML-1"), ("MWCNP", "ORACLE"))
 
 def paired_rows(record: dict) -> list[dict]:
     """The paired differences ``PAIRED_METHODS`` of every setting of a results record."""
-    per_task = {(row["setting"], row["method"]): row["per_task"] for row in record["rows"]}
+    per_task = per_task_by_row(record)
     settings = dict.fromkeys(row["setting"] for row in record["rows"])
     return [{"setting": setting, "a": a, "b": b,
              **paired_difference(per_task[setting, a], per_task[setting, b], record["metric"])}

@@ -141,7 +141,7 @@ def test_other_quick_presets_run_on_the_cpu(tmp_path, experiment, args, settings
         assert result.returncode == 0, result.stderr[-3000:]
         ends = [line for line in result.stdout.splitlines() if "episodes ended by" in line]
         counts = [sum(int(part.rsplit(" ", 1)[1]) for part in line.split(": ", 1)[1].split(", ")) for line in ends]
-        assert counts == [4, 4]  # 2 tasks x 2 rollouts, each with one cause
+        assert counts == [4, 2]  # 2 tasks x (2 real, 1 imagined) rollouts, each with one cause
         result = subprocess.run([sys.executable, "-m", "experiments.walker_imagination", str(tmp_path / "run")],
                                 capture_output=True, text=True, cwd=ROOT, env=env)
         assert result.returncode == 1 and "env.horizon" in result.stderr  # the quick run's flags not given

@@ -68,3 +68,18 @@ def test_compare_refuses_runs_on_other_tasks_and_missing_results(tmp_path):
                           ((a, tmp_path / "missing"), "does not exist")]:
         result = _compare(*runs)
         assert result.returncode == 1 and message in result.stderr and "Traceback" not in result.stderr
+
+
+def test_walker_end_causes_name_the_rule_that_ended_each_rollout():
+    from experiments.walker_imagination import end_causes
+    from mwcnp_jax.rollout import Transition
+
+    healthy = [1.2, 0.0]  # (height, angle)
+    last_obs = {"height below range": [0.5, 0.0], "height above range": [2.5, 0.0],
+                "angle out of range": [1.2, -1.5], "termination head": healthy, "horizon": healthy}
+    next_obs = np.array([[healthy, healthy, last, healthy] for last in last_obs.values()], np.float32)
+    done = np.array([[False, False, cause != "horizon", False] for cause in last_obs])
+    mask = np.array([[True, True, True, cause == "horizon"] for cause in last_obs])
+    zeros = np.zeros(done.shape, np.float32)
+    rollouts = Transition(next_obs, zeros[..., None], zeros, next_obs, done, mask)
+    assert end_causes(rollouts) == dict.fromkeys(last_obs, 1)
