@@ -93,6 +93,15 @@ def test_evaluation_only_run_reuses_the_trained_models(finished_run, tmp_path):
     assert json.loads((out / "config.json").read_text())["reuse_training_from"] == str(finished_run)
 
 
+def test_evaluation_only_run_into_its_own_source_is_refused_and_deletes_nothing(finished_run):
+    before = (finished_run / "results.json").read_bytes()
+    result = run_point([*TINY, "--out", str(finished_run), "--reuse-training-from", str(finished_run),
+                        "--overwrite"])
+    assert result.returncode == 1 and "must name another folder than --out" in result.stderr
+    assert (finished_run / "results.json").read_bytes() == before
+    assert (finished_run / "checkpoints" / "meta.ckpt").is_file() and (finished_run / "dataset").is_dir()
+
+
 @pytest.mark.parametrize("args, message", [
     (["--cnp.n-steps", "50"], "cnp.n_steps differ"),
     (["--seeds", "2"], "seeds differ"),
