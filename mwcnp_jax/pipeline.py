@@ -743,6 +743,7 @@ def _run_stages(
     seconds["report"] = time.perf_counter() - start
     record["stage_seconds"] = seconds
     record["provenance"] = origin
+    record["device_memory"] = provenance.device_memory()
     atomic_write_text(out / "results.md", report.markdown_table(record, spec))
     atomic_write_json(out / "results.json", record)
     log.info("done: %s", json.dumps(seconds))

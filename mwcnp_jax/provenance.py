@@ -42,6 +42,25 @@ def devices() -> dict:
     return {"backend": jax.default_backend(), "device_kind": found[0].device_kind, "n_devices": len(found)}
 
 
+def device_memory() -> list[dict] | None:
+    """Per accelerator, the most memory this process has held on it so far
+    (``{"device", "peak_bytes_in_use", "bytes_limit"}``); None on CPUs, which report no such
+    statistics."""
+    out = []
+    for device in jax.devices():
+        stats = device.memory_stats() if device.platform != "cpu" else None
+        if not stats or "peak_bytes_in_use" not in stats:
+            return None
+        out.append(
+            {
+                "device": str(device),
+                "peak_bytes_in_use": int(stats["peak_bytes_in_use"]),
+                "bytes_limit": int(stats.get("bytes_limit", 0)),
+            }
+        )
+    return out
+
+
 def git_commit(root: Path = SOURCE_ROOT) -> dict | None:
     """``{"commit", "dirty"}`` of the git checkout at ``root`` (dirty: tracked files differ from
     the commit), or None where ``root`` is not a git checkout or git is missing."""
