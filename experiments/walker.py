@@ -4,8 +4,13 @@
 No reference NoRML config exists for the Walker. The default below was chosen from the nearest
 reference (HalfCheetah: gamma 0.99, whitened returns) and the cart-pole config (learned
 per-parameter inner rates and offset), with all 40 meta-training tasks in every iteration so the
-GPU runs 1000 environments per rollout phase. Preset ``paper``: 1000-step episodes, the scale
-the paper's returns suggest; ``h200``: 200-step episodes (PEARL / ProMP).
+GPU runs 1000 environments per rollout phase. The offset ``e`` learns at a tenth of the outer
+rate (``offset_lr_scale=0.1``), chosen by ``python -m experiments.walker_search``: at the full
+rate ``e`` became the meta-update again and did the whole adaptation (results/README.md).
+
+Presets: ``paper``: 1000-step episodes, the scale the paper's returns suggest; ``h200``: 200-step
+episodes (PEARL / ProMP); ``h200_full_offset_lr``: the setup of the committed
+``results/walker_h100`` run (200-step episodes, ``e`` at the full outer rate).
 """
 
 from __future__ import annotations
@@ -46,11 +51,11 @@ WALKER_NORML = NormlConfig(
     whiten_advantages=True,
     max_grad_norm=10.0,
     log_rollouts_per_phase=1,
+    offset_lr_scale=0.1,
 )
 
 
-# Walker experiment: NoRML on 40 meta-training tasks, tested on 100 unseen tasks; 200-step
-# episodes (the setup of the committed horizon-200 runs).
+# Walker experiment: NoRML on 40 meta-training tasks, tested on 100 unseen tasks; 200-step episodes.
 H200 = ExperimentConfig(
     out=Path("runs/walker_h200"),
     env=WalkerEnv(horizon=200),
@@ -74,6 +79,11 @@ PAPER = dataclasses.replace(
 PRESETS = {
     "paper": PAPER,
     "h200": H200,
+    "h200_full_offset_lr": dataclasses.replace(
+        H200,
+        out=Path("runs/walker_h200_full_offset_lr"),
+        norml=dataclasses.replace(WALKER_NORML, offset_lr_scale=1.0),
+    ),
     "quick": dataclasses.replace(
         H200,
         out=Path("runs/walker_quick"),

@@ -29,6 +29,8 @@ from pathlib import Path
 import numpy as np
 
 SEARCH_SCALE = (
+    "--preset",
+    "h200",
     "--env.horizon",
     "200",
     "--norml.n-iterations",
@@ -108,6 +110,11 @@ def run_candidate(name: str, out: Path, extra: Sequence[str]) -> None:
     run_main(cfg, run)
 
 
+def _values(statistic: dict | float) -> list[float]:
+    """A per-layer statistic's values (a dict per layer, or one number)."""
+    return list(statistic.values()) if isinstance(statistic, dict) else [statistic]
+
+
 def summary_table(out: Path) -> str:
     lines = [
         "| candidate | PRE | OFFSET | DATA | NORML-1 | MWCNP | ORACLE | DATA - PRE | ORACLE - OFFSET "
@@ -121,13 +128,14 @@ def summary_table(out: Path) -> str:
         record = json.loads(path.read_text())
         r, p = record["returns"], record["paired"]
         interval = lambda d: f"{d['mean']:+.1f} [{d['ci95'][0]:+.1f}, {d['ci95'][1]:+.1f}]"
-        cosines = record["offset_cos_meta_update"].values()
-        cos = f"{min(cosines):.2f} to {max(cosines):.2f}" if record["offset_cos_meta_update"] else "-"
-        lr = record["inner_lr"]
-        lr_text = (
-            f"{min(lr['min'].values()):.2g} to {max(lr['max'].values()):.2g}, "
-            f"{max(lr['frac_negative'].values()):.2f}"
+        # Records written before the per-layer diagnostics hold one number per quantity under
+        # older keys ("offset": {"cos_per_leaf"}, scalar inner-rate statistics).
+        cosines = list(
+            record.get("offset_cos_meta_update", record.get("offset", {}).get("cos_per_leaf", {})).values()
         )
+        cos = f"{min(cosines):.2f} to {max(cosines):.2f}" if cosines else "-"
+        lr = {q: _values(v) for q, v in record["inner_lr"].items()}
+        lr_text = f"{min(lr['min']):.2g} to {max(lr['max']):.2g}, {max(lr['frac_negative']):.2f}"
         methods = " | ".join(f"{r[m]:.1f}" for m in ("PRE", "OFFSET", "DATA", "NORML-1", "MWCNP", "ORACLE"))
         lines.append(
             f"| {name} | {methods} | {interval(p['DATA - PRE'])} | {interval(p['ORACLE - OFFSET'])} "
