@@ -67,6 +67,11 @@ class EvalConfig:
     environment's horizon; the default) or "context" (no longer than the real data the setting
     reads: 5 or 50 steps in the cart-pole settings, the paper's "roll-out lengths of 5 and 50"
     read literally; the whole horizon where a setting reads the whole real rollout)."""
+    tasks_per_batch: int = 25
+    """Target tasks evaluated per compiled call (the progress bar advances per batch); 0: all
+    target tasks in one call. With ``threefry2x32`` keys a task's draws do not depend on the
+    batch; with ``rbg`` (the experiments' default) they do, so a result is reproduced with the
+    same value (earlier runs evaluated all target tasks in one call: 0)."""
 
     RANGES: ClassVar[dict[str, str]] = {
         "n_adaptation_rollouts": "[2, inf)",  # 1 real + at least one imagined
@@ -74,6 +79,7 @@ class EvalConfig:
         "n_seeds": "(0, inf)",
         "n_kept_imagined": "[0, inf)",
         "imagination_noise": "[0, inf)",
+        "tasks_per_batch": "[0, inf)",
     }
 
     def __post_init__(self):
@@ -245,10 +251,13 @@ class Evaluator:
         task_params: PyTree,
         key: jax.Array,
         n_context: int | jax.Array | None = None,
+        first_task: int | jax.Array = 0,
     ) -> TaskEvaluation:
         """:meth:`evaluate_task` over ``task_params [tasks]`` and ``eval_cfg.n_seeds`` seeds.
 
-        Seed ``j`` of task ``i`` uses ``fold_in(fold_in(key, i), j)``. Leaves ``[tasks, seeds, ...]``.
+        Seed ``j`` of task ``i`` uses ``fold_in(fold_in(key, first_task + i), j)``: a batch of
+        target tasks starting at ``first_task`` draws what the whole list would draw for them.
+        Leaves ``[tasks, seeds, ...]``.
         """
         n_tasks = jax.tree_util.tree_leaves(task_params)[0].shape[0]
         task_params = constrain(task_params, self.mesh)
@@ -259,4 +268,4 @@ class Evaluator:
 
         seeds = jnp.arange(self.eval_cfg.n_seeds)
         per_seed = lambda i, params: jax.vmap(lambda s: one(i, s, params))(seeds)
-        return constrain(jax.vmap(per_seed)(jnp.arange(n_tasks), task_params), self.mesh)
+        return constrain(jax.vmap(per_seed)(first_task + jnp.arange(n_tasks), task_params), self.mesh)

@@ -544,22 +544,39 @@ def evaluate_stage(
     -> ``{setting: TaskEvaluation}`` with leaves ``[seeds, tasks, eval_seeds, ...]``.
     """
     cnp = CNP(env.obs_dim, env.act_dim, cnp_cfg)
-    targets = env.task_params(jnp.asarray(env.target_task_ids))
+    target_ids = np.asarray(env.target_task_ids)
+    batches = task_batches(len(target_ids), eval_cfg.tasks_per_batch)
     keys = seed_keys(seeds, Stage.EVALUATE)
 
     evaluator = Evaluator(env, norml_cfg, cnp, eval_cfg, mesh)
 
     @jax.jit
-    def evaluate(meta_params, cnp_model, keys, n_context):  # one compile for every setting
-        one_seed = lambda m, c, k: evaluator.evaluate_tasks(m, c, targets, k, n_context)
+    def evaluate(meta_params, cnp_model, keys, n_context, task_ids, first_task):
+        # One compile for every setting and batch: the batches have one size (the last padded).
+        targets = env.task_params(task_ids)
+        one_seed = lambda m, c, k: evaluator.evaluate_tasks(m, c, targets, k, n_context, first_task)
         return seed_map(one_seed, len(seeds))(meta_params, cnp_model, keys)
 
     results = {}
-    with tqdm(settings, desc="evaluate", unit="setting", dynamic_ncols=True) as bar:
-        for setting in bar:
+    with tqdm(total=len(settings) * len(batches), desc="evaluate", unit="batch", dynamic_ncols=True) as bar:
+        for setting in settings:
             n = env.horizon if setting.n_context_transitions is None else setting.n_context_transitions
-            results[setting.name] = to_host(evaluate(meta_params, cnp_model, keys, n))
+            parts = []
+            for batch in batches:
+                bar.set_postfix_str(f"{setting.name}, tasks {batch[0]}-{batch[-1]}")
+                padded = np.resize(target_ids[batch], batches[0].size)  # repeats, dropped below
+                part = to_host(evaluate(meta_params, cnp_model, keys, n, jnp.asarray(padded), int(batch[0])))
+                parts.append(jax.tree_util.tree_map(lambda x, k=batch.size: x[:, :k], part))
+                bar.update()
+            results[setting.name] = jax.tree_util.tree_map(lambda *xs: np.concatenate(xs, axis=1), *parts)
     return results
+
+
+def task_batches(n_tasks: int, per_batch: int) -> list[np.ndarray]:
+    """Consecutive target-task indices in batches of ``per_batch`` (0: one batch of all); the
+    last batch may be shorter."""
+    size = n_tasks if per_batch <= 0 else min(per_batch, n_tasks)
+    return [np.arange(start, min(start + size, n_tasks)) for start in range(0, n_tasks, size)]
 
 
 EVALUATION_ONLY_FIELDS = ("eval", "reuse_training_from")

@@ -152,3 +152,38 @@ def test_dr_has_no_offset_and_does_not_adapt():
     got = by_method(jax.jit(evaluator.adapt)(params, model, task, jax.random.PRNGKey(7))[0])
     for method in METHODS:
         assert_trees_close(got[method], params.policy)
+
+
+@dataclasses.dataclass(frozen=True)
+class ThreeTargetLineEnv(LineEnv):
+    @property
+    def target_task_ids(self) -> tuple[int, ...]:
+        return (0, 4, 7)
+
+
+def test_task_batches_cover_every_target_once():
+    from mwcnp_jax.pipeline import task_batches
+
+    assert [b.tolist() for b in task_batches(5, 2)] == [[0, 1], [2, 3], [4]]
+    assert [b.tolist() for b in task_batches(3, 0)] == [[0, 1, 2]]
+    assert [b.tolist() for b in task_batches(3, 10)] == [[0, 1, 2]]
+
+
+def test_evaluation_in_batches_of_target_tasks_matches_one_call():
+    """With threefry keys, evaluating the targets in padded batches draws what one call draws."""
+    from mwcnp_jax.config import Setting
+    from mwcnp_jax.pipeline import evaluate_stage
+
+    cfg, params, model, _, _ = setup()
+    env = ThreeTargetLineEnv()
+    stack = lambda tree: jax.tree_util.tree_map(lambda x: x[None], tree)
+    settings = (Setting("whole"), Setting("two", 2))
+
+    def evaluate(per_batch):
+        eval_cfg = dataclasses.replace(EVAL, tasks_per_batch=per_batch)
+        return evaluate_stage(env, cfg, CNP_CFG, eval_cfg, stack(params), stack(model), settings, (0,))
+
+    whole, batched = evaluate(0), evaluate(2)  # 3 targets in batches of 2: the last one padded
+    for setting in settings:
+        assert np.shape(whole[setting.name].returns["PRE"]) == (1, 3, EVAL.n_seeds)
+    assert_trees_close(batched, whole)
