@@ -38,6 +38,7 @@ from mwcnp_jax.rollout import (
     first_episode,
     imagined_rollout,
     mean_episode_length,
+    physics_counts,
     real_rollout,
     stack_trees,
 )
@@ -99,6 +100,7 @@ class TaskEvaluation(NamedTuple):
     imagined: Transition  # [n_kept_imagined, T]
     evaluated: dict  # method -> Transition [T], the first evaluation rollout
     episode_length: dict  # "real" / "imagined" -> [] mean length under the meta-policy
+    physics: dict  # "adaptation" / each method -> [2] int32 (diverged steps, steps) of its real rollouts
 
 
 def first_transitions(rollout: Transition, n: int | jax.Array | None) -> Transition:
@@ -182,11 +184,13 @@ class Evaluator:
         key: jax.Array,
         n_context: int | jax.Array | None = None,
     ):
-        """Adapt to one task by every method -> ``(policies [methods], real [T], imagined, lengths)``.
+        """Adapt to one task by every method
+        -> ``(policies [methods], real [T], imagined, lengths, counts)``.
 
         ``policies`` is the policy params of :data:`METHODS`, stacked on a leading axis. The three
         adaptation batches are padded to one size so a single inner step is traced for all;
-        ``OFFSET`` and ``DATA`` are the two parts of NORML-1's step.
+        ``OFFSET`` and ``DATA`` are the two parts of NORML-1's step. ``counts [2]``: diverged
+        steps and steps of the real adaptation rollouts (:func:`physics_counts`).
         """
         env, norml_cfg = self.env, self.norml_cfg
         nets = make_networks(env, norml_cfg)
@@ -214,7 +218,8 @@ class Evaluator:
         )
         keep = jax.tree_util.tree_map(lambda x: x[: self.eval_cfg.n_kept_imagined], imagined)
         lengths = {"real": mean_episode_length(real), "imagined": mean_episode_length(imagined)}
-        return policies, jax.tree_util.tree_map(lambda x: x[0], one_real), keep, lengths
+        counts = physics_counts(env, real)
+        return policies, jax.tree_util.tree_map(lambda x: x[0], one_real), keep, lengths, counts
 
     def evaluate_task(
         self,
@@ -226,7 +231,7 @@ class Evaluator:
     ) -> TaskEvaluation:
         """Adapt by every method and score each with the same evaluation keys (one task, one seed)."""
         adapt_key, eval_key = jax.random.split(key)
-        policies, real, imagined, lengths = self.adapt(
+        policies, real, imagined, lengths, adaptation_counts = self.adapt(
             meta_params, cnp_model, task_params, adapt_key, n_context
         )
         nets = make_networks(self.env, self.norml_cfg)
@@ -235,14 +240,16 @@ class Evaluator:
         def score(policy):
             act = nets.act_fn(policy)
             rollouts = jax.vmap(lambda k: real_rollout(self.env, task_params, act, k))(eval_keys)
-            return jnp.mean(episode_return(rollouts)), jax.tree_util.tree_map(lambda x: x[0], rollouts)
+            first = jax.tree_util.tree_map(lambda x: x[0], rollouts)
+            return jnp.mean(episode_return(rollouts)), first, physics_counts(self.env, rollouts)
 
-        returns, evaluated = jax.vmap(score)(policies)
+        returns, evaluated, counts = jax.vmap(score)(policies)
         returns = {method: returns[i] for i, method in enumerate(METHODS)}
+        physics = {"adaptation": adaptation_counts, **{m: counts[i] for i, m in enumerate(METHODS)}}
         evaluated = {
             m: jax.tree_util.tree_map(operator.itemgetter(i), evaluated) for i, m in enumerate(METHODS)
         }
-        return TaskEvaluation(returns, real, imagined, evaluated, lengths)
+        return TaskEvaluation(returns, real, imagined, evaluated, lengths, physics)
 
     def evaluate_tasks(
         self,

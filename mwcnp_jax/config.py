@@ -78,6 +78,9 @@ class ExperimentConfig(Generic[EnvT]):
     config the norml.* fields started from."""
     diagnostics_every: int = 10
     """Log the meta-training diagnostics of every seed every N meta-iterations (and at the last)."""
+    max_diverged_fraction: float = 1e-3
+    """Fail the run (after writing its results, the affected rows flagged) when more than this
+    share of the real steps of meta-training or of the evaluation had diverging physics."""
     prng_impl: PrngImpl = "rbg"
     """JAX PRNG for the run: rbg compiles several times faster than threefry on a CPU."""
     reuse_training_from: Path | None = None
@@ -95,6 +98,7 @@ class ExperimentConfig(Generic[EnvT]):
         "seeds": "(0, inf)",
         "meta_chunk_iterations": "(0, inf)",
         "diagnostics_every": "(0, inf)",
+        "max_diverged_fraction": "[0, 1]",
     }
 
     def __post_init__(self):

@@ -30,7 +30,7 @@ from mwcnp_jax.envs.base import Environment
 from mwcnp_jax.networks import ACTIVATIONS, Activation, GaussianPolicy, PseudoAdvantage, gaussian_log_prob
 from mwcnp_jax.numerics import guarded_update, masked_mean
 from mwcnp_jax.ranges import check_ranges
-from mwcnp_jax.rollout import SAMPLERS, Transition, batched_real_rollouts, mean_episode_return
+from mwcnp_jax.rollout import SAMPLERS, Transition, batched_real_rollouts, mean_episode_return, physics_counts
 from mwcnp_jax.sharding import Mesh, constrain
 
 Variant = Literal["norml", "maml", "dr"]
@@ -543,13 +543,17 @@ class MetaTrainer:
             iteration=state.iteration + 1,
             skipped_updates=state.skipped_updates + skipped.astype(jnp.int32),
         )
+        counts = physics_counts(env, inner_batch) + physics_counts(env, outer_batch)
         metrics = {
             # the mean per task of the mean return per kept episode
             "pre_update_return": jnp.mean(jax.vmap(mean_episode_return)(inner_batch)),
             "post_update_return": jnp.mean(jax.vmap(mean_episode_return)(outer_batch)),
             "outer_loss": loss,
-            "grad_norm": optax.global_norm(grads),
+            "grad_norm": optax.tree_utils.tree_norm(grads),
             "update_skipped": skipped,
+            # int32 counts over both phases' rollouts, summed per chunk in the logs
+            "diverged_steps": counts[0],
+            "real_steps": counts[1],
             "diagnostics": meta_diagnostics(
                 params.policy,
                 params.inner_lr,

@@ -199,11 +199,12 @@ def _write_jsonl(path: Path, rows: list[dict]) -> None:
 
 
 def _chunk_summary(metrics: dict, chunk: int) -> dict:
-    """Host metrics of one chunk -> their means (counts for flags)."""
+    """Host metrics of one chunk -> their means (sums for flags and integer counts)."""
     row: dict[str, float] = {"chunk": chunk}
     for name, values in metrics.items():
         values = np.asarray(values)
-        row[name] = int(values.sum()) if values.dtype == bool else float(values.mean())
+        counted = values.dtype == bool or np.issubdtype(values.dtype, np.integer)
+        row[name] = int(values.sum()) if counted else float(values.mean())
     return row
 
 
@@ -580,7 +581,8 @@ def task_batches(n_tasks: int, per_batch: int) -> list[np.ndarray]:
 
 
 EVALUATION_ONLY_FIELDS = ("eval", "reuse_training_from")
-LOGGING_ONLY_FIELDS = ("diagnostics_every",)  # change what is logged, not what is trained
+# change what is logged or checked, not what is trained
+LOGGING_ONLY_FIELDS = ("diagnostics_every", "max_diverged_fraction")
 
 
 def _training_fields(record: dict) -> dict:
@@ -754,7 +756,7 @@ def _run_stages(
     )
     seconds["evaluate"] = time.perf_counter() - start
     start = time.perf_counter()
-    record = report.results_record(cfg.env, spec, evaluations, cnp_history)
+    record = report.results_record(cfg.env, spec, evaluations, cnp_history, meta_history)
     report.write_figures(cfg.env, spec, evaluations, record, out / "figures")
     report.learning_curve(meta_history, cfg.env.name, out / "figures")
     seconds["report"] = time.perf_counter() - start
@@ -764,4 +766,24 @@ def _run_stages(
     atomic_write_text(out / "results.md", report.markdown_table(record, spec))
     atomic_write_json(out / "results.json", record)
     log.info("done: %s", json.dumps(seconds))
+    check_physics(record["physics"], cfg.max_diverged_fraction, out)
     return record
+
+
+class PhysicsDivergedError(NumericalFaultError):
+    """Too many real steps had diverging physics for the results to mean anything."""
+
+
+def check_physics(physics: dict, max_fraction: float, out: Path) -> None:
+    """Raise :class:`PhysicsDivergedError` when a stage's share of diverged steps (``physics``:
+    the ``results.json`` entry) exceeds ``max_fraction``; otherwise log any divergence."""
+    for stage, counts in physics.items():
+        if not counts or not counts["diverged"]:
+            continue
+        text = f"{counts['diverged']} of {counts['steps']} real {stage.replace('_', '-')} steps"
+        if counts["fraction"] > max_fraction:
+            raise PhysicsDivergedError(
+                f"physics diverged in {text} ({100 * counts['fraction']:.2g}%, more than "
+                f"max_diverged_fraction {max_fraction:g}); the rows are flagged in {out / 'results.md'}"
+            )
+        log.warning("physics diverged in %s (within max_diverged_fraction)", text)

@@ -118,8 +118,33 @@ def paired_rows(record: dict) -> list[dict]:
     ]
 
 
-def results_record(env, spec, evaluations: dict, cnp_history: list) -> dict:
-    """``evaluations``: ``{setting: TaskEvaluation}`` with leaves ``[train_seeds, tasks, eval_seeds]``."""
+def physics_summary(evaluations: dict, meta_history: list | None) -> dict:
+    """Diverged physics steps per stage: ``{"meta_train", "evaluation"}`` -> ``{"diverged",
+    "steps", "fraction"}`` (``meta_train`` from the chunk rows of ``logs/meta_train.jsonl``; None
+    where those rows predate the count)."""
+
+    def entry(diverged: int, steps: int) -> dict:
+        return {"diverged": diverged, "steps": steps, "fraction": diverged / steps if steps else 0.0}
+
+    counts = np.zeros(2, np.int64)
+    for evaluation in evaluations.values():
+        for value in evaluation.physics.values():
+            counts += np.asarray(value, np.int64).reshape(-1, 2).sum(0)
+    chunks = [row for row in meta_history or [] if "chunk" in row]
+    counted = bool(chunks) and all("diverged_steps" in row for row in chunks)
+    return {
+        "meta_train": entry(
+            sum(int(row["diverged_steps"]) for row in chunks), sum(int(row["real_steps"]) for row in chunks)
+        )
+        if counted
+        else None,
+        "evaluation": entry(int(counts[0]), int(counts[1])),
+    }
+
+
+def results_record(env, spec, evaluations: dict, cnp_history: list, meta_history: list | None = None) -> dict:
+    """``evaluations``: ``{setting: TaskEvaluation}`` with leaves ``[train_seeds, tasks, eval_seeds]``;
+    ``meta_history``: the rows of ``logs/meta_train.jsonl`` (for the diverged-step count)."""
     rows = []
     for setting in spec.settings:
         by_seed = evaluations[setting.name]
@@ -130,6 +155,7 @@ def results_record(env, spec, evaluations: dict, cnp_history: list) -> dict:
             values = metric_values(returns, spec.metric)
             per_task = values.mean(axis=1)
             per_train_seed = metric_values(np.asarray(by_seed.returns[method]), spec.metric).mean((1, 2))
+            diverged, steps = np.asarray(by_seed.physics[method], np.int64).reshape(-1, 2).sum(0)
             rows.append(
                 {
                     "setting": setting.name,
@@ -145,6 +171,8 @@ def results_record(env, spec, evaluations: dict, cnp_history: list) -> dict:
                     "n_train_seeds": int(len(per_train_seed)),
                     "per_train_seed_mean": [float(v) for v in per_train_seed],
                     "mean_ci95": mean_ci95(per_train_seed),
+                    "diverged_steps": int(diverged),  # in the evaluation rollouts of this row
+                    "real_steps": int(steps),
                 }
             )
     lengths = {
@@ -162,6 +190,7 @@ def results_record(env, spec, evaluations: dict, cnp_history: list) -> dict:
         "rows": rows,
         "paper": spec.paper,
         "cnp_validation_nll": [h["validation_nll"] for h in cnp_history],
+        "physics": physics_summary(evaluations, meta_history),
     }
     record["paired"] = paired_rows(record)
     return record
@@ -207,6 +236,23 @@ def markdown_table(record: dict, spec) -> str:
             "",
             f"Paired over the target tasks ({setting}; same real rollout and evaluation noise, "
             f"95% Student-t interval over tasks): " + "; ".join(texts),
+        ]
+    diverged_rows = [r for r in record["rows"] if r.get("diverged_steps")]
+    if diverged_rows:
+        lines += [
+            "",
+            "**Physics diverged** in the evaluation rollouts of "
+            + ", ".join(
+                f"{r['setting']} {r['method']} ({r['diverged_steps']} of {r['real_steps']} steps)"
+                for r in diverged_rows
+            )
+            + ": those rows score steps the divergence guard stopped.",
+        ]
+    meta_train = (record.get("physics") or {}).get("meta_train")
+    if meta_train and meta_train["diverged"]:
+        lines += [
+            "",
+            f"**Physics diverged** in {meta_train['diverged']} of {meta_train['steps']} meta-training steps.",
         ]
     if "stage_seconds" in record:
         lines += [

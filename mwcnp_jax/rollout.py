@@ -187,6 +187,13 @@ def batched_real_rollouts(
     return jax.vmap(one_task, in_axes=(0, 0, policy_axis))(jnp.arange(n_tasks), task_params, policy_params)
 
 
+def physics_counts(env: Environment, rollouts: Transition) -> jax.Array:
+    """``[2]`` int32: (diverged steps, steps) among the counted transitions of real ``rollouts``
+    ``[..., T]`` (:meth:`Environment.diverged`)."""
+    diverged = env.diverged(rollouts.obs, rollouts.reward, rollouts.next_obs, rollouts.done) & rollouts.mask
+    return jnp.stack([diverged.sum(dtype=jnp.int32), rollouts.mask.sum(dtype=jnp.int32)])
+
+
 def episode_return(transitions: Transition) -> jax.Array:
     """Undiscounted return of each rollout, masked -> ``transitions.reward.shape[:-1]``."""
     return jnp.sum(jnp.where(transitions.mask, transitions.reward, 0.0), axis=-1)

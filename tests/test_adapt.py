@@ -187,3 +187,55 @@ def test_evaluation_in_batches_of_target_tasks_matches_one_call():
     for setting in settings:
         assert np.shape(whole[setting.name].returns["PRE"]) == (1, 3, EVAL.n_seeds)
     assert_trees_close(batched, whole)
+
+
+@dataclasses.dataclass(frozen=True)
+class DivergingLineEnv(ThreeTargetLineEnv):
+    """Counts a step as diverged whenever the point ends right of the origin."""
+
+    def diverged(self, obs, reward, next_obs, done):
+        return next_obs[..., 0] > 0
+
+
+def test_diverged_steps_are_counted_flagged_and_fail_the_run(tmp_path):
+    from mwcnp_jax import report
+    from mwcnp_jax.config import ExperimentSpec, Setting
+    from mwcnp_jax.pipeline import PhysicsDivergedError, check_physics, evaluate_stage
+
+    cfg, params, model, _, _ = setup()
+    env = DivergingLineEnv()
+    stack = lambda tree: jax.tree_util.tree_map(lambda x: x[None], tree)
+    spec = ExperimentSpec(metric="post_update_return", settings=(Setting("whole"),), paper={}, figures=())
+    evaluations = evaluate_stage(env, cfg, CNP_CFG, EVAL, stack(params), stack(model), spec.settings, (0,))
+    record = report.results_record(
+        env, spec, evaluations, [], [{"chunk": 0, "diverged_steps": 0, "real_steps": 9}]
+    )
+    rows = {row["method"]: row for row in record["rows"]}
+    per_method_steps = len(env.target_task_ids) * EVAL.n_seeds * EVAL.n_eval_rollouts * env.horizon
+    assert all(row["real_steps"] == per_method_steps for row in rows.values())  # no step terminates
+    assert any(0 < row["diverged_steps"] < per_method_steps for row in rows.values())
+    physics = record["physics"]
+    assert physics["meta_train"] == {"diverged": 0, "steps": 9, "fraction": 0.0}
+    assert physics["evaluation"]["diverged"] >= sum(row["diverged_steps"] for row in rows.values())
+    assert "**Physics diverged**" in report.markdown_table(record, spec)
+    with pytest.raises(PhysicsDivergedError, match="real evaluation steps"):
+        check_physics(physics, 1e-3, tmp_path)
+    check_physics(physics, 1.0, tmp_path)  # within the allowed share: logged, not raised
+    clean = report.results_record(ENV, spec, evaluations, [], None)  # older logs: no meta-train count
+    assert clean["physics"]["meta_train"] is None
+
+
+def test_meta_training_counts_diverged_and_real_steps():
+    from mwcnp_jax.norml import MetaTrainer
+
+    cfg = NormlConfig(policy_hidden=(8,), advantage_hidden=(8,), tasks_per_iteration=2, rollouts_per_task=3)
+    counts = {}
+    for env in (ThreeTargetLineEnv(), DivergingLineEnv()):
+        trainer = MetaTrainer(env, cfg)
+        _, metrics, _ = jax.jit(trainer.step)(trainer.init(jax.random.PRNGKey(0)), jax.random.PRNGKey(1))
+        counts[env.diverged.__qualname__] = (int(metrics["diverged_steps"]), int(metrics["real_steps"]))
+    steps = 2 * cfg.tasks_per_iteration * cfg.rollouts_per_task * ThreeTargetLineEnv().horizon
+    assert counts["Environment.diverged"] == (0, steps)
+    assert (
+        0 < counts["DivergingLineEnv.diverged"][0] < steps and counts["DivergingLineEnv.diverged"][1] == steps
+    )

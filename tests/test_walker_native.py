@@ -200,6 +200,12 @@ def test_diverged_step_is_held_and_done(tasks):
     healthy = jax.jit(jax.vmap(lambda s, a, p: NATIVE.step(None, s, a, p)))(state, actions[:, 0], params)
     np.testing.assert_array_equal(result.state.qpos[3:], healthy.state.qpos[3:])  # others unaffected
     assert not result.done[3:].any()
+    # the guarded steps are the ones results.json counts as diverged, and only those
+    obs = jax.vmap(NATIVE.observe)(start)
+    flagged = np.asarray(NATIVE.diverged(obs, result.reward, result.obs, result.done))
+    np.testing.assert_array_equal(flagged, np.arange(len(flagged)) < 3)
+    healthy_obs = jax.vmap(NATIVE.observe)(state)
+    assert not np.asarray(NATIVE.diverged(healthy_obs, healthy.reward, healthy.obs, healthy.done)).any()
 
 
 def test_task_models_and_cache():

@@ -103,6 +103,13 @@ class Environment(abc.ABC):
     def done_from_obs(self, next_obs: jax.Array) -> jax.Array:
         """The termination rule applied to an observation (for imagined transitions) -> [] bool."""
 
+    def diverged(self, obs: jax.Array, reward: jax.Array, next_obs: jax.Array, done: jax.Array) -> jax.Array:
+        """Which recorded real transitions ``[..., obs_dim]`` / ``[...]`` are steps whose physics
+        diverged (counted in ``results.json``) -> ``[...]`` bool. None by default: an
+        environment with a divergence guard recognises the steps it guarded."""
+        del obs, reward, next_obs
+        return jnp.zeros(jnp.shape(done), bool)
+
     def validate(self) -> None:
         """Refuse impossible static settings with a message naming the field (an environment
         with rules across its fields extends this)."""

@@ -171,6 +171,9 @@ class WalkerEnv(Environment):
     def reward_from_obs(self, obs, action, next_obs):
         return rules.reward_from_obs(obs, action, next_obs)
 
+    def diverged(self, obs, reward, next_obs, done):
+        return rules.is_guarded_step(obs, reward, next_obs, done)
+
     def done_from_obs(self, next_obs):
         return rules.done_from_obs(next_obs)
 

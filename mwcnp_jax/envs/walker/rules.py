@@ -78,6 +78,14 @@ def has_diverged(state: WalkerState) -> jax.Array:
     return ~(finite & (jnp.abs(state.qvel) < DIVERGED_QVEL).all())
 
 
+def is_guarded_step(obs: jax.Array, reward: jax.Array, next_obs: jax.Array, done: jax.Array) -> jax.Array:
+    """``[...]`` bool: recorded transitions that the divergence guard of :func:`transition` made
+    (the observation unchanged bit for bit, reward 0, done). A step of the physics changes the
+    observation and earns the alive bonus, so no undiverged step looks like this."""
+    held = (next_obs == obs) | (jnp.isnan(next_obs) & jnp.isnan(obs))
+    return done & (reward == 0.0) & jnp.all(held, axis=-1)
+
+
 def transition(state: WalkerState, action: jax.Array, next_state: WalkerState, dt: float) -> StepResult:
     """The env step's outputs given the physics' ``next_state``, with the divergence guard."""
     diverged = has_diverged(next_state)
