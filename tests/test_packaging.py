@@ -100,3 +100,18 @@ def test_version_has_one_source():
     assert "version" in PROJECT["dynamic"] and "version" not in PROJECT
     assert PYPROJECT["tool"]["setuptools"]["dynamic"]["version"] == {"attr": "mwcnp_jax.__version__"}
     assert mwcnp_jax.__version__.count(".") == 2
+
+
+def test_importing_the_walker_prints_nothing():
+    """MJX's notice about a missing warp-lang does not reach a user's console."""
+    import subprocess
+
+    out = subprocess.run(
+        [sys.executable, "-c", "import mwcnp_jax.envs.walker.env"],
+        capture_output=True,
+        text=True,
+        check=True,
+        cwd=ROOT,
+        timeout=120,
+    )
+    assert out.stdout == ""

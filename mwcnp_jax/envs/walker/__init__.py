@@ -12,6 +12,7 @@
 Imports flow one way: ``model`` <- ``rules``, ``mjx_engine``, ``native`` <- ``env`` <- ``brax_env``.
 """
 
+from mwcnp_jax.envs.walker import _quiet_mjx  # noqa: F401  (first: MJX's import-time notice)
 from mwcnp_jax.envs.walker.env import BACKENDS, WalkerEnv
 from mwcnp_jax.envs.walker.mjx_engine import apply_params, invweight0
 from mwcnp_jax.envs.walker.model import (
