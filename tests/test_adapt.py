@@ -12,10 +12,13 @@ import numpy as np
 import pytest
 from flax import struct
 
+from mwcnp_jax import report
 from mwcnp_jax.adapt import METHODS, EvalConfig, Evaluator, _pad_rollouts
 from mwcnp_jax.cnp import CNP, CNPConfig, Normalizer
+from mwcnp_jax.config import ExperimentSpec, Setting
 from mwcnp_jax.envs.base import Environment, StepResult
-from mwcnp_jax.norml import NormlConfig, init_meta_params, inner_update, make_networks
+from mwcnp_jax.norml import MetaTrainer, NormlConfig, init_meta_params, inner_update, make_networks
+from mwcnp_jax.pipeline import PhysicsDivergedError, check_physics, evaluate_stage, task_batches
 
 
 @struct.dataclass
@@ -155,15 +158,34 @@ def test_dr_has_no_offset_and_does_not_adapt():
 
 
 @dataclasses.dataclass(frozen=True)
-class ThreeTargetLineEnv(LineEnv):
+class DivergingLineEnv(LineEnv):
+    """Three target tasks; counts a step as diverged whenever the point ends right of the origin
+    (the count changes no rollout)."""
+
     @property
     def target_task_ids(self) -> tuple[int, ...]:
         return (0, 4, 7)
 
+    def diverged(self, obs, reward, next_obs, done):
+        return next_obs[..., 0] > 0
+
+
+SETTINGS = (Setting("whole"), Setting("two", 2))
+SPEC = ExperimentSpec(metric="post_update_return", settings=SETTINGS, paper={}, figures=())
+
+
+@functools.cache
+def staged_evaluation(per_batch: int):
+    """``evaluate_stage`` of one training seed on :class:`DivergingLineEnv`, computed once."""
+    cfg, params, model, _, _ = setup()
+    stack = lambda tree: jax.tree_util.tree_map(lambda x: x[None], tree)
+    eval_cfg = dataclasses.replace(EVAL, tasks_per_batch=per_batch)
+    return evaluate_stage(
+        DivergingLineEnv(), cfg, CNP_CFG, eval_cfg, stack(params), stack(model), SETTINGS, (0,)
+    )
+
 
 def test_task_batches_cover_every_target_once():
-    from mwcnp_jax.pipeline import task_batches
-
     assert [b.tolist() for b in task_batches(5, 2)] == [[0, 1], [2, 3], [4]]
     assert [b.tolist() for b in task_batches(3, 0)] == [[0, 1, 2]]
     assert [b.tolist() for b in task_batches(3, 10)] == [[0, 1, 2]]
@@ -171,71 +193,42 @@ def test_task_batches_cover_every_target_once():
 
 def test_evaluation_in_batches_of_target_tasks_matches_one_call():
     """With threefry keys, evaluating the targets in padded batches draws what one call draws."""
-    from mwcnp_jax.config import Setting
-    from mwcnp_jax.pipeline import evaluate_stage
-
-    cfg, params, model, _, _ = setup()
-    env = ThreeTargetLineEnv()
-    stack = lambda tree: jax.tree_util.tree_map(lambda x: x[None], tree)
-    settings = (Setting("whole"), Setting("two", 2))
-
-    def evaluate(per_batch):
-        eval_cfg = dataclasses.replace(EVAL, tasks_per_batch=per_batch)
-        return evaluate_stage(env, cfg, CNP_CFG, eval_cfg, stack(params), stack(model), settings, (0,))
-
-    whole, batched = evaluate(0), evaluate(2)  # 3 targets in batches of 2: the last one padded
-    for setting in settings:
+    whole, batched = staged_evaluation(0), staged_evaluation(2)  # batches of 2: the last one padded
+    for setting in SETTINGS:
         assert np.shape(whole[setting.name].returns["PRE"]) == (1, 3, EVAL.n_seeds)
     assert_trees_close(batched, whole)
 
 
-@dataclasses.dataclass(frozen=True)
-class DivergingLineEnv(ThreeTargetLineEnv):
-    """Counts a step as diverged whenever the point ends right of the origin."""
-
-    def diverged(self, obs, reward, next_obs, done):
-        return next_obs[..., 0] > 0
-
-
 def test_diverged_steps_are_counted_flagged_and_fail_the_run(tmp_path):
-    from mwcnp_jax import report
-    from mwcnp_jax.config import ExperimentSpec, Setting
-    from mwcnp_jax.pipeline import PhysicsDivergedError, check_physics, evaluate_stage
-
-    cfg, params, model, _, _ = setup()
     env = DivergingLineEnv()
-    stack = lambda tree: jax.tree_util.tree_map(lambda x: x[None], tree)
-    spec = ExperimentSpec(metric="post_update_return", settings=(Setting("whole"),), paper={}, figures=())
-    evaluations = evaluate_stage(env, cfg, CNP_CFG, EVAL, stack(params), stack(model), spec.settings, (0,))
+    evaluations = staged_evaluation(0)
     record = report.results_record(
-        env, spec, evaluations, [], [{"chunk": 0, "diverged_steps": 0, "real_steps": 9}]
+        env, SPEC, evaluations, [], [{"chunk": 0, "diverged_steps": 0, "real_steps": 9}]
     )
-    rows = {row["method"]: row for row in record["rows"]}
-    per_method_steps = len(env.target_task_ids) * EVAL.n_seeds * EVAL.n_eval_rollouts * env.horizon
-    assert all(row["real_steps"] == per_method_steps for row in rows.values())  # no step terminates
-    assert any(0 < row["diverged_steps"] < per_method_steps for row in rows.values())
+    rows = {(row["setting"], row["method"]): row for row in record["rows"]}
+    per_row_steps = len(env.target_task_ids) * EVAL.n_seeds * EVAL.n_eval_rollouts * env.horizon
+    assert all(row["real_steps"] == per_row_steps for row in rows.values())  # no step terminates
+    assert any(0 < row["diverged_steps"] < per_row_steps for row in rows.values())
     physics = record["physics"]
     assert physics["meta_train"] == {"diverged": 0, "steps": 9, "fraction": 0.0}
     assert physics["evaluation"]["diverged"] >= sum(row["diverged_steps"] for row in rows.values())
-    assert "**Physics diverged**" in report.markdown_table(record, spec)
+    assert "**Physics diverged**" in report.markdown_table(record, SPEC)
     with pytest.raises(PhysicsDivergedError, match="real evaluation steps"):
         check_physics(physics, 1e-3, tmp_path)
     check_physics(physics, 1.0, tmp_path)  # within the allowed share: logged, not raised
-    clean = report.results_record(ENV, spec, evaluations, [], None)  # older logs: no meta-train count
-    assert clean["physics"]["meta_train"] is None
+    older = report.results_record(env, SPEC, evaluations, [], None)  # logs without the meta-train count
+    assert older["physics"]["meta_train"] is None
+
+
+def test_environments_without_a_guard_report_no_divergence():
+    obs = jnp.zeros((2, 3, 1))
+    assert not LineEnv().diverged(obs, jnp.zeros((2, 3)), obs, jnp.ones((2, 3), bool)).any()
 
 
 def test_meta_training_counts_diverged_and_real_steps():
-    from mwcnp_jax.norml import MetaTrainer
-
     cfg = NormlConfig(policy_hidden=(8,), advantage_hidden=(8,), tasks_per_iteration=2, rollouts_per_task=3)
-    counts = {}
-    for env in (ThreeTargetLineEnv(), DivergingLineEnv()):
-        trainer = MetaTrainer(env, cfg)
-        _, metrics, _ = jax.jit(trainer.step)(trainer.init(jax.random.PRNGKey(0)), jax.random.PRNGKey(1))
-        counts[env.diverged.__qualname__] = (int(metrics["diverged_steps"]), int(metrics["real_steps"]))
-    steps = 2 * cfg.tasks_per_iteration * cfg.rollouts_per_task * ThreeTargetLineEnv().horizon
-    assert counts["Environment.diverged"] == (0, steps)
-    assert (
-        0 < counts["DivergingLineEnv.diverged"][0] < steps and counts["DivergingLineEnv.diverged"][1] == steps
-    )
+    trainer = MetaTrainer(DivergingLineEnv(), cfg)
+    _, metrics, _ = jax.jit(trainer.step)(trainer.init(jax.random.PRNGKey(0)), jax.random.PRNGKey(1))
+    steps = 2 * cfg.tasks_per_iteration * cfg.rollouts_per_task * LineEnv().horizon
+    assert int(metrics["real_steps"]) == steps
+    assert 0 < int(metrics["diverged_steps"]) < steps
