@@ -34,6 +34,25 @@ def split_tool_argv(argv: Sequence[str] | None) -> tuple[list[str], list[str]]:
     return argv[:cut], argv[cut + 1 :]
 
 
+def run_config(
+    presets: dict[str, ExperimentConfig], run: Path, argv: Sequence[str], prog: str
+) -> ExperimentConfig:
+    """The config of the finished run in ``run`` (its ``config.json``), with the flags ``argv``
+    on top (eval.* flags; a training field changed by a flag is refused when the run is loaded).
+    With ``--preset NAME`` in ``argv`` the preset is the base instead, as for the experiment."""
+    if any(arg == "--preset" or arg.startswith("--preset=") for arg in argv):
+        return parse_config(presets, argv, prog)
+    from mwcnp_jax.io import FileFormatError, read_json
+    from mwcnp_jax.runs import config_from_record
+
+    spec = next(iter(presets.values())).spec
+    try:
+        base = config_from_record(read_json(Path(run) / "config.json", "run config"), spec)
+    except (FileFormatError, OSError, KeyError, TypeError, ValueError) as err:
+        fail(f"cannot read the config of run {run}: {err}")
+    return parse_config({"run": base}, argv, prog, default_preset="run")
+
+
 def parse_config(
     presets: dict[str, ExperimentConfig], argv: Sequence[str] | None, prog: str, default_preset: str = "paper"
 ) -> ExperimentConfig:

@@ -6,8 +6,8 @@ adapted policy's real rollout, and a rollout imagined in the CNP from the same i
 observation. All three are drawn from observations alone: the joint positions are the observed
 (or, imagined, predicted) ``qpos[1:]`` and the x position is integrated from the observed
 (predicted) forward velocity ``obs[8]``, so the panels compare like with like. A rollout that has
-ended stays on its last frame. ``FLAGS`` are the ``python -m experiments.walker`` flags the run was
-made with (none for the default run).
+ended stays on its last frame. The run is reopened with its own ``config.json``; ``FLAGS``
+(``python -m experiments.walker`` flags) may change ``eval.*`` fields on top of it.
 
 Rendering is offscreen with MuJoCo's renderer; ``MUJOCO_GL`` picks the OpenGL backend (default
 here ``egl``; ``osmesa`` is the software alternative).
@@ -174,7 +174,7 @@ def render(
 
 
 def main(argv: Sequence[str] | None = None) -> None:
-    from experiments.cli import fail, parse_config, run_main, split_tool_argv
+    from experiments.cli import fail, run_config, run_main, split_tool_argv
     from experiments.walker import PRESETS
 
     own, walker_flags = split_tool_argv(argv)
@@ -194,7 +194,7 @@ def main(argv: Sequence[str] | None = None) -> None:
     args = parser.parse_args(own)
     if args.size < 16 or args.every < 1 or args.max_frames < 1 or args.noise < 0:
         parser.error("--size must be at least 16, --every and --max-frames positive, --noise non-negative")
-    cfg = parse_config(PRESETS, walker_flags, prog="python -m experiments.walker")
+    cfg = run_config(PRESETS, args.run, walker_flags, prog="python -m experiments.walker")
     if not 0 <= args.task < cfg.env.num_target_tasks:
         parser.error(f"--task must be in [0, {cfg.env.num_target_tasks}), got {args.task}")
     cfg = dataclasses.replace(cfg, out=args.run / "videos")  # load_trained refuses out == run

@@ -3,8 +3,8 @@ finished Walker run's meta-policy, and the calibration of its CNP's one-step pre
 
     python -m experiments.walker_imagination RUN [--tasks 10] [--rollouts 8] [--noise 1] [-- FLAGS]
 
-``FLAGS`` are the ``python -m experiments.walker`` flags the run was made with (none for the
-default run); the run's config must match them. For each of the first ``--tasks`` target tasks,
+The run is reopened with its own ``config.json``; ``FLAGS`` (``python -m experiments.walker``
+flags) may change ``eval.*`` fields on top of it. For each of the first ``--tasks`` target tasks,
 the evaluation's adaptation rollouts (``Evaluator.adaptation_rollouts``): ``--rollouts`` real
 rollouts of the meta-policy, the first conditioning the CNP, and one fewer imagined from its
 initial observation with imagination noise ``--noise``. Prints
@@ -26,7 +26,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from experiments.cli import parse_config, run_main, split_tool_argv
+from experiments.cli import run_config, run_main, split_tool_argv
 from experiments.walker import PRESETS
 from mwcnp_jax.adapt import Evaluator
 from mwcnp_jax.cnp import CNP
@@ -113,7 +113,7 @@ def main(argv: Sequence[str] | None = None) -> None:
     args = parser.parse_args(own)
     if args.tasks <= 0 or args.rollouts < 2 or args.noise < 0:
         parser.error("--tasks must be positive, --rollouts at least 2 and --noise non-negative")
-    cfg = parse_config(PRESETS, walker_flags, prog="python -m experiments.walker")
+    cfg = run_config(PRESETS, args.run, walker_flags, prog="python -m experiments.walker")
     cfg = dataclasses.replace(cfg, out=args.run / "imagination_diagnostics")  # never written
     run_main(
         cfg,

@@ -37,6 +37,27 @@ def _from_record(cls: type, record: dict) -> Any:
     return cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in record.items() if k in names})
 
 
+def config_from_record(record: dict, spec) -> Any:
+    """The :class:`mwcnp_jax.config.ExperimentConfig` a run's ``config.json`` ``record``
+    describes, with the experiment's ``spec`` (not part of the file)."""
+    from mwcnp_jax.adapt import EvalConfig
+    from mwcnp_jax.config import ExperimentConfig
+
+    nested = {
+        "env": _from_record(type(make(record["env"]["name"])), record["env"]),
+        "norml": _from_record(NormlConfig, record["norml"]),
+        "cnp": _from_record(CNPConfig, record["cnp"]),
+        "eval": _from_record(EvalConfig, record.get("eval", {})),
+    }
+    names = {f.name for f in dataclasses.fields(ExperimentConfig) if f.init}
+    top = {
+        k: v
+        for k, v in record.items()
+        if k in names and k not in nested and k not in ("out", "reuse_training_from")
+    }
+    return ExperimentConfig(**top, **nested, spec=spec)
+
+
 def load_run(path: str | Path) -> Run:
     """The env, config, meta-policy parameters, CNP and normaliser of the finished run in ``path``
     (its ``config.json`` and ``checkpoints/``); pure pytrees, ready to ``jit``."""

@@ -389,3 +389,17 @@ def mw_as_context(rollout):
     from mwcnp_jax.adapt import as_context
 
     return as_context(jax.tree_util.tree_map(lambda x: x[None], rollout))
+
+
+def test_a_finished_run_is_reopened_with_its_own_config(finished_run):
+    """The tools that evaluate a finished run (render, walker_imagination) start from its
+    config.json, not from a preset it may not have used."""
+    from experiments.cli import run_config
+    from mwcnp_jax.pipeline import _training_fields, config_record
+
+    recorded = json.loads((finished_run / "config.json").read_text())
+    cfg = run_config(point.PRESETS, finished_run, ["--eval.n-seeds", "1"], prog="test")
+    assert cfg.eval.n_seeds == 1
+    assert _training_fields(config_record(cfg)) == _training_fields(recorded)
+    preset = run_config(point.PRESETS, finished_run, ["--preset", "paper"], prog="test")
+    assert _training_fields(config_record(preset)) != _training_fields(recorded)  # TINY differs from paper
