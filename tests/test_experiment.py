@@ -325,14 +325,18 @@ def test_other_quick_presets_run_on_the_cpu(tmp_path, experiment, args, settings
             sum(int(part.rsplit(" ", 1)[1]) for part in line.split(": ", 1)[1].split(", ")) for line in ends
         ]
         assert counts == [4, 2]  # 2 tasks x (2 real, 1 imagined) rollouts, each with one cause
+        changed = [
+            sys.executable,
+            "-m",
+            "experiments.walker_imagination",
+            str(tmp_path / "run"),
+            "--tasks",
+            "1",
+        ]
         result = subprocess.run(
-            [sys.executable, "-m", "experiments.walker_imagination", str(tmp_path / "run")],
-            capture_output=True,
-            text=True,
-            cwd=ROOT,
-            env=env,
+            [*changed, "--", "--env.horizon", "31"], capture_output=True, text=True, cwd=ROOT, env=env
         )
-        assert result.returncode == 1 and "env.horizon" in result.stderr  # the quick run's flags not given
+        assert result.returncode == 1 and "env.horizon" in result.stderr  # only eval.* may change
 
 
 def test_evaluation_only_run_accepts_a_run_recorded_before_a_field_existed(finished_run, tmp_path):
