@@ -546,7 +546,7 @@ def evaluate_stage(
     """
     cnp = CNP(env.obs_dim, env.act_dim, cnp_cfg)
     target_ids = np.asarray(env.target_task_ids)
-    batches = task_batches(len(target_ids), eval_cfg.tasks_per_batch)
+    size, batches = task_batches(len(target_ids), eval_cfg.tasks_per_batch, 1 if mesh is None else mesh.size)
     keys = seed_keys(seeds, Stage.EVALUATE)
 
     evaluator = Evaluator(env, norml_cfg, cnp, eval_cfg, mesh)
@@ -565,7 +565,7 @@ def evaluate_stage(
             parts = []
             for batch in batches:
                 bar.set_postfix_str(f"{setting.name}, tasks {batch[0]}-{batch[-1]}")
-                padded = np.resize(target_ids[batch], batches[0].size)  # repeats, dropped below
+                padded = np.resize(target_ids[batch], size)  # repeats, dropped below
                 part = to_host(evaluate(meta_params, cnp_model, keys, n, jnp.asarray(padded), int(batch[0])))
                 parts.append(jax.tree_util.tree_map(lambda x, k=batch.size: x[:, :k], part))
                 bar.update()
@@ -573,11 +573,15 @@ def evaluate_stage(
     return results
 
 
-def task_batches(n_tasks: int, per_batch: int) -> list[np.ndarray]:
-    """Consecutive target-task indices in batches of ``per_batch`` (0: one batch of all); the
-    last batch may be shorter."""
+def task_batches(n_tasks: int, per_batch: int, multiple: int = 1) -> tuple[int, list[np.ndarray]]:
+    """Consecutive target-task indices in batches of ``per_batch`` (0: one batch of all)
+    -> ``(size, batches)``: ``size``, the compiled batch size, is rounded up to a multiple of
+    ``multiple`` (the device count, so the task axis shards evenly); a batch shorter than
+    ``size`` (the last, or a single one) is padded to it by the caller."""
     size = n_tasks if per_batch <= 0 else min(per_batch, n_tasks)
-    return [np.arange(start, min(start + size, n_tasks)) for start in range(0, n_tasks, size)]
+    starts = range(0, n_tasks, size)
+    batches = [np.arange(start, min(start + size, n_tasks)) for start in starts]
+    return -(-size // multiple) * multiple, batches
 
 
 EVALUATION_ONLY_FIELDS = ("eval", "reuse_training_from")

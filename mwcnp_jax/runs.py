@@ -37,18 +37,24 @@ def _from_record(cls: type, record: dict) -> Any:
     return cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in record.items() if k in names})
 
 
-def config_from_record(record: dict, spec) -> Any:
-    """The :class:`mwcnp_jax.config.ExperimentConfig` a run's ``config.json`` ``record``
-    describes, with the experiment's ``spec`` (not part of the file)."""
+def _sections(record: dict) -> dict:
+    """The nested config dataclasses of a run's ``config.json`` ``record``: env, norml, cnp, eval."""
     from mwcnp_jax.adapt import EvalConfig
-    from mwcnp_jax.config import ExperimentConfig
 
-    nested = {
+    return {
         "env": _from_record(type(make(record["env"]["name"])), record["env"]),
         "norml": _from_record(NormlConfig, record["norml"]),
         "cnp": _from_record(CNPConfig, record["cnp"]),
         "eval": _from_record(EvalConfig, record.get("eval", {})),
     }
+
+
+def config_from_record(record: dict, spec) -> Any:
+    """The :class:`mwcnp_jax.config.ExperimentConfig` a run's ``config.json`` ``record``
+    describes, with the experiment's ``spec`` (not part of the file)."""
+    from mwcnp_jax.config import ExperimentConfig
+
+    nested = _sections(record)
     names = {f.name for f in dataclasses.fields(ExperimentConfig) if f.init}
     top = {
         k: v
@@ -65,10 +71,8 @@ def load_run(path: str | Path) -> Run:
 
     path = Path(path)
     config = read_json(path / "config.json", "run config")
-    env_record = config["env"]
-    env = _from_record(type(make(env_record["name"])), env_record)
-    norml = _from_record(NormlConfig, config["norml"])
-    cnp_cfg = _from_record(CNPConfig, config["cnp"])
+    sections = _sections(config)
+    env, norml, cnp_cfg = sections["env"], sections["norml"], sections["cnp"]
     seeds = tuple(range(config["seed"], config["seed"] + config["seeds"]))
     n_chunks = {
         "meta.ckpt": norml.n_iterations // config["meta_chunk_iterations"],

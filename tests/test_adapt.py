@@ -186,9 +186,12 @@ def staged_evaluation(per_batch: int):
 
 
 def test_task_batches_cover_every_target_once():
-    assert [b.tolist() for b in task_batches(5, 2)] == [[0, 1], [2, 3], [4]]
-    assert [b.tolist() for b in task_batches(3, 0)] == [[0, 1, 2]]
-    assert [b.tolist() for b in task_batches(3, 10)] == [[0, 1, 2]]
+    listed = lambda *args: (lambda size, batches: (size, [b.tolist() for b in batches]))(*task_batches(*args))
+    assert listed(5, 2) == (2, [[0, 1], [2, 3], [4]])
+    assert listed(3, 0) == (3, [[0, 1, 2]])
+    assert listed(3, 10) == (3, [[0, 1, 2]])
+    assert listed(10, 25, 4) == (12, [list(range(10))])  # padded so that 4 devices shard evenly
+    assert listed(10, 3, 4) == (4, [[0, 1, 2], [3, 4, 5], [6, 7, 8], [9]])
 
 
 def test_evaluation_in_batches_of_target_tasks_matches_one_call():
