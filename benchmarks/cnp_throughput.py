@@ -17,7 +17,10 @@ variants (same parameters, same batches, the same guarded Adam update, ``CNPTrai
 * ``packed gather``: ``CNP.loss`` on the same batch drawn from obs, action and next obs stored as
   one ``[.., 2 obs + act]`` array (2 gathers instead of 6);
 * ``bf16``: matmul inputs and activations in bfloat16 (parameters, latent mean, loss and Adam in
-  float32).
+  float32);
+* ``recomputed``: ``CNP.loss`` under ``jax.checkpoint``, saving nothing (``all``) or only the
+  matmul outputs (``dots``) for the backward pass, which recomputes the rest (the HBM floor
+  printed beside them still counts stored activations, so it is not their floor).
 
     python -m benchmarks.cnp_throughput [--quick] [--out DIR]
 """
@@ -147,23 +150,30 @@ def pack(data) -> jax.Array:
     )
 
 
-def concatenated_latent_update(trainer: CNPTrainer, state: CNPTrainState, batch: CNPBatch, dtype):
-    """``CNPTrainer.update`` with :func:`concatenated_latent_loss` in place of ``CNP.loss``."""
-    cnp, norm = trainer.cnp, state.model.normalizer
-    loss, grads = jax.value_and_grad(lambda net: concatenated_latent_loss(cnp, net, norm, batch, dtype))(
-        state.model.net
-    )
+REMAT_POLICIES = {
+    "all": None,  # nothing saved: the backward pass recomputes every activation
+    "dots": jax.checkpoint_policies.dots_with_no_batch_dims_saveable,  # matmul outputs kept
+}
+
+
+def update_with(trainer: CNPTrainer, state: CNPTrainState, loss_of_net):
+    """``CNPTrainer.update`` with ``loss_of_net(net) -> loss`` in place of its ``CNP.loss``."""
+    loss, grads = jax.value_and_grad(loss_of_net)(state.model.net)
     net, opt_state, skipped = guarded_update(
-        make_cnp_optimizer(cnp.cfg), loss, grads, state.opt_state, state.model.net
+        make_cnp_optimizer(trainer.cnp.cfg), loss, grads, state.opt_state, state.model.net
     )
     new_state = CNPTrainState(dataclasses.replace(state.model, net=net), opt_state, state.step + 1)
     return new_state, {"loss": loss, "update_skipped": skipped}
 
 
-def variant_step(trainer: CNPTrainer, concatenated: bool, packed: bool, dtype=jnp.float32):
+def variant_step(
+    trainer: CNPTrainer, concatenated: bool, packed: bool, dtype=jnp.float32, remat: str | None = None
+):
     """A jitted ``(state, key, data, packed_data) -> (state, metrics)`` like ``CNPTrainer.step``:
     ``CNP.loss`` or its concatenated-latent form (in ``dtype``), on a batch drawn by
-    ``sample_batch`` or its packed form (the same draws)."""
+    ``sample_batch`` or its packed form (the same draws); with ``remat`` (a key of
+    ``REMAT_POLICIES``) the loss is wrapped in ``jax.checkpoint``, trading stored activations
+    for recomputation in the backward pass."""
     cnp = trainer.cnp
 
     def step(state: CNPTrainState, key, data, packed_data):
@@ -174,8 +184,13 @@ def variant_step(trainer: CNPTrainer, concatenated: bool, packed: bool, dtype=jn
         else:
             batch = sample_batch(key, data, cnp.cfg)
         if concatenated:
-            return concatenated_latent_update(trainer, state, batch, dtype)
-        return trainer.update(state, batch)
+            norm = state.model.normalizer
+            loss_of_net = lambda net: concatenated_latent_loss(cnp, net, norm, batch, dtype)
+        else:
+            loss_of_net = lambda net: cnp.loss(dataclasses.replace(state.model, net=net), batch)
+        if remat is not None:
+            loss_of_net = jax.checkpoint(loss_of_net, policy=REMAT_POLICIES[remat])
+        return update_with(trainer, state, loss_of_net)
 
     return jax.jit(step)
 
@@ -281,12 +296,14 @@ def time_library(obs_dim, act_dim, batch_tasks, repeats, precision=None, compute
     return t
 
 
-def time_variant(obs_dim, act_dim, batch_tasks, repeats, concatenated, packed, compute_dtype="float32"):
+def time_variant(
+    obs_dim, act_dim, batch_tasks, repeats, concatenated, packed, compute_dtype="float32", remat=None
+):
     """Time :func:`variant_step`; records ``|loss - float32 library loss|`` on one shared batch."""
     normalizer, data = synthetic(obs_dim, act_dim)
     trainer = CNPTrainer(CNP(obs_dim, act_dim, cnp_config(batch_tasks, compute_dtype)))
     packed_data = pack(data) if packed else None
-    step = variant_step(trainer, concatenated, packed, jnp.dtype(compute_dtype))
+    step = variant_step(trainer, concatenated, packed, jnp.dtype(compute_dtype), remat)
     state0 = trainer.init(jax.random.PRNGKey(0), normalizer)
     f32_trainer = CNPTrainer(CNP(obs_dim, act_dim, cnp_config(batch_tasks)))
     _, m_lib = jax.jit(f32_trainer.step)(state0, jax.random.PRNGKey(123), data)
@@ -385,6 +402,18 @@ def run(quick: bool = False, out=common.DEFAULT_OUT) -> dict:
             lambda: time_variant(obs_dim, act_dim, b, reps, False, True, "bfloat16"),
             True,
             2,
+        ),
+        *(
+            (
+                f"library loss, recomputed ({policy}), {name}",
+                lambda policy=policy, dtype=dtype: time_variant(
+                    obs_dim, act_dim, b, reps, False, False, dtype, remat=policy
+                ),
+                True,
+                nbytes,
+            )
+            for policy in REMAT_POLICIES
+            for name, dtype, nbytes in (("f32", "float32", 4), ("bf16", "bfloat16", 2))
         ),
     ]
     if not gpu:  # bf16 matmuls are emulated on this CPU: not informative, and slow

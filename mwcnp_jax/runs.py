@@ -37,7 +37,7 @@ def _from_record(cls: type, record: dict) -> Any:
     return cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in record.items() if k in names})
 
 
-def _sections(record: dict) -> dict:
+def config_sections(record: dict) -> dict:
     """The nested config dataclasses of a run's ``config.json`` ``record``: env, norml, cnp, eval."""
     from mwcnp_jax.adapt import EvalConfig
 
@@ -54,7 +54,7 @@ def config_from_record(record: dict, spec) -> Any:
     describes, with the experiment's ``spec`` (not part of the file)."""
     from mwcnp_jax.config import ExperimentConfig
 
-    nested = _sections(record)
+    nested = config_sections(record)
     names = {f.name for f in dataclasses.fields(ExperimentConfig) if f.init}
     top = {
         k: v
@@ -71,7 +71,7 @@ def load_run(path: str | Path) -> Run:
 
     path = Path(path)
     config = read_json(path / "config.json", "run config")
-    sections = _sections(config)
+    sections = config_sections(config)
     env, norml, cnp_cfg = sections["env"], sections["norml"], sections["cnp"]
     seeds = tuple(range(config["seed"], config["seed"] + config["seeds"]))
     n_chunks = {

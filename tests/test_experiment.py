@@ -407,3 +407,20 @@ def test_a_finished_run_is_reopened_with_its_own_config(finished_run):
     assert _training_fields(config_record(cfg)) == _training_fields(recorded)
     preset = run_config(point.PRESETS, finished_run, ["--preset", "paper"], prog="test")
     assert _training_fields(config_record(preset)) != _training_fields(recorded)  # TINY differs from paper
+
+
+def test_cnp_precision_trains_both_dtypes_beside_a_finished_run(finished_run, tmp_path):
+    """``benchmarks.cnp_precision`` trains on the run's dataset in a scratch folder: both dtypes
+    are recorded, and the run folder is left as it was."""
+    from benchmarks import cnp_precision
+
+    before = sorted((p.relative_to(finished_run), p.stat().st_mtime_ns) for p in finished_run.rglob("*"))
+    cnp_precision.main([str(finished_run), "--steps", "50", "--out", str(tmp_path)])
+    (record_path,) = tmp_path.glob("cnp_precision_*.json")
+    record = json.loads(record_path.read_text())
+    assert [r["compute_dtype"] for r in record["results"]] == ["float32", "bfloat16"]
+    assert all(np.isfinite(r["validation_nll"]) and r["history"][-1]["step"] == 50 for r in record["results"])
+    assert record["nll_difference_bf16_minus_f32"] != 0.0  # two trainings, not one reported twice
+    assert (
+        sorted((p.relative_to(finished_run), p.stat().st_mtime_ns) for p in finished_run.rglob("*")) == before
+    )

@@ -99,10 +99,12 @@ def test_packed_gather_draws_the_library_batch(walker_dims_batch):
     assert leaves_equal(packed, batch)
 
 
-def test_library_variant_step_is_the_trainer_step(walker_dims_batch):
+@pytest.mark.parametrize("remat", [None, *bench.REMAT_POLICIES])
+def test_library_variant_step_is_the_trainer_step(walker_dims_batch, remat):
+    """The packed gather, recomputed activations or not, takes the trainer's step."""
     trainer, state, data, _ = walker_dims_batch
     want_state, want = jax.jit(trainer.step)(state, jax.random.PRNGKey(5), data)
-    step = bench.variant_step(trainer, concatenated=False, packed=True)
+    step = bench.variant_step(trainer, concatenated=False, packed=True, remat=remat)
     got_state, got = step(state, jax.random.PRNGKey(5), data, bench.pack(data))
     np.testing.assert_allclose(got["loss"], want["loss"], rtol=1e-6)
     for a, b in zip(jax.tree_util.tree_leaves(got_state), jax.tree_util.tree_leaves(want_state), strict=True):
