@@ -1,8 +1,10 @@
 """Walker physics on a CPU: the MJX backend, the native backend through the env API, bare MuJoCo.
 
-Three engines on the same work, in the same run, at each task count: every task with its own
-random parameters, the same initial states (``env.reset``) and the same random controls
-(``[tasks, steps, 6]``, each held for ``frame_skip`` physics steps):
+Four engines on the same work, in the same run, at each task count: every environment with its
+task's random parameters (``--distinct D``: D tasks, each ``tasks / D`` consecutive environments,
+task-major as the pipeline's ``tasks x rollouts`` batch; default every environment its own task),
+the same initial states (``env.reset``) and the same random controls (``[tasks, steps, 6]``, each
+held for ``frame_skip`` physics steps):
 
 * ``mjx``: ``WalkerEnv(backend="mjx")`` (fast solver settings, the env defaults), a jitted
   ``vmap`` over tasks of a ``lax.scan`` over ``env.step``;
@@ -16,6 +18,9 @@ random parameters, the same initial states (``env.reset``) and the same random c
   (``nstep=frame_skip``) from Python, the same chunking as the backend without JAX, which
   separates the cost of stepping in ``frame_skip`` chunks from the cost of the callback.
 
+The bare calls are built by :func:`bare_call` (also used by ``walker_native_gap.py``); here with
+mujoco's input checks on and outputs allocated by each call.
+
 Reported: physics steps/s = tasks * steps * frame_skip / wall seconds, and per CPU-second of this
 process (all its threads; less sensitive to other processes on a shared host), best of ``--repeats`` timed
 calls after a warm-up call (which compiles, and builds the native models); the engines are
@@ -23,6 +28,7 @@ timed in interleaved rounds, so load from other processes on a shared host hits 
 for all (Newton 2 iterations, 4 line-search steps, eulerdamp off).
 
     python benchmarks/walker_native.py            # 100 and 1000 tasks, 25 env steps
+    python benchmarks/walker_native.py --tasks 1000 --distinct 40   # the pipeline's shape
     python benchmarks/walker_native.py --quick    # small smoke run
 """
 
@@ -32,6 +38,8 @@ import argparse
 import json
 import os
 import time
+from collections.abc import Callable
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -64,9 +72,20 @@ def make_run(env: WalkerEnv):
     return jax.jit(jax.vmap(one_task))
 
 
-def workload(n_tasks: int, steps: int):
+def workload(n_tasks: int, steps: int, distinct: int | None = None):
+    """Task parameters, initial states and controls ``[n_tasks, steps, 6]`` of ``n_tasks`` environments.
+
+    ``distinct``: only that many tasks, each repeated over ``n_tasks // distinct`` consecutive
+    environments (task-major, as the pipeline's ``tasks x rollouts`` batch); states and controls
+    stay distinct. Default: every environment its own task.
+    """
     env = WalkerEnv(backend="mjx")
     params = jax.jit(env.task_params)(jnp.arange(n_tasks))
+    if distinct:
+        if n_tasks % distinct:
+            raise ValueError(f"{n_tasks} environments do not split into {distinct} equal tasks")
+        idx = jnp.arange(n_tasks) // (n_tasks // distinct)
+        params = jax.tree_util.tree_map(lambda x: x[idx], params)
     state, _ = jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.PRNGKey(0), n_tasks), params)
     rng = np.random.default_rng(0)
     actions = jnp.asarray(rng.uniform(-1.0, 1.0, (n_tasks, steps, 6)), jnp.float32)
@@ -100,96 +119,148 @@ def row(
     }
 
 
-def env_call(backend: str, n_tasks: int, steps: int):
+def env_call(backend: str, n_tasks: int, steps: int, distinct: int | None = None):
+    """The jitted env (``make_run``) of ``backend`` on the workload, blocked on."""
     env = WalkerEnv(backend=backend)
-    params, state, actions = workload(n_tasks, steps)
+    params, state, actions = workload(n_tasks, steps, distinct)
     run = make_run(env)
     return lambda: jax.block_until_ready(run(state, params, actions))
 
 
-def bare_inputs(n_tasks: int, steps: int):
+class BareInputs(NamedTuple):
+    """The workload as ``mujoco.rollout`` arrays, with the native backend's own models."""
+
+    models: list  # one MjModel per environment (rows of one task share one)
+    datas: list  # one MjData per thread
+    initial: np.ndarray  # [n, 1 + nq + nv]: time, qpos, qvel
+    control: np.ndarray  # [n, steps * frame_skip, nu]
+    frame_skip: int
+    timestep: float
+
+
+def bare_inputs(n_tasks: int, steps: int, distinct: int | None = None) -> BareInputs:
     """The native backend's own models for the tasks, and the workload as rollout arrays."""
     env = WalkerEnv(backend="mujoco")
     engine = env.engine.host
-    params, state, actions = workload(n_tasks, steps)
+    params, state, actions = workload(n_tasks, steps, distinct)
     flat = np.concatenate(
         [np.asarray(getattr(params, f), np.float32).reshape(n_tasks, -1) for f in walker_native.PARAM_FIELDS],
         1,
     )
     models = list(engine.models_for(flat))
-    datas = [mujoco.MjData(models[0]) for _ in range(os.cpu_count())]
+    datas = [mujoco.MjData(models[0]) for _ in range(os.cpu_count() or 1)]
     initial = np.concatenate(
         [np.zeros((n_tasks, 1)), np.asarray(state.qpos, np.float64), np.asarray(state.qvel, np.float64)], 1
     )
     control = np.repeat(np.asarray(actions, np.float64), env.frame_skip, axis=1)
-    return env, models, datas, initial, control
+    return BareInputs(models, datas, initial, control, env.frame_skip, env.timestep)
 
 
-def bare_call(pool, n_tasks: int, steps: int):
-    """One ``mujoco.rollout`` call over the whole horizon."""
-    _, models, datas, initial, control = bare_inputs(n_tasks, steps)
-    warm = np.zeros((n_tasks, models[0].nv))
-    return lambda: pool.rollout(models, datas, initial, control, initial_warmstart=warm)[0]
+def _outputs(n: int, nstep: int, nstate: int) -> dict:
+    return {"state": np.empty((n, nstep, nstate)), "sensordata": np.empty((n, nstep, 0))}
 
 
-def bare_per_step_call(pool, n_tasks: int, steps: int):
-    """``mujoco.rollout`` once per env step (``nstep=frame_skip``), the warm start carried."""
-    env, models, datas, initial, control = bare_inputs(n_tasks, steps)
-    k, nstate = env.frame_skip, initial.shape[1]
+def bare_call(
+    pool,
+    bare: BareInputs,
+    nstep: int | None = None,
+    models: list | None = None,
+    chunk_size: int | None = None,
+    skip_checks: bool = False,
+    preallocate: bool = False,
+) -> Callable[[], np.ndarray]:
+    """Bare ``mujoco.rollout`` over the horizon in calls of ``nstep`` physics steps -> final states.
+
+    ``nstep``: default the whole horizon in one call (the bound); ``frame_skip``: one call per env
+    step, as an env API must, the warm start carried between calls as the backend does (the last
+    two physics steps' velocity difference). ``models``: instead of ``bare.models`` (e.g. one
+    model for all); ``chunk_size``: the thread pool's (default mujoco's); ``skip_checks``:
+    mujoco's; ``preallocate``: output arrays allocated once here, not by every call.
+    """
+    models = bare.models if models is None else models
+    n, horizon = bare.control.shape[:2]
+    k = horizon if nstep is None else nstep
+    calls, qvel = horizon // k, 1 + models[0].nq
+    out = _outputs(n, k, bare.initial.shape[1]) if preallocate else {}
 
     def call():
-        current, warm = initial, np.zeros((n_tasks, models[0].nv))
-        for t in range(steps):
-            out = np.empty((n_tasks, k, nstate))
-            pool.rollout(
+        current, warm = bare.initial, np.zeros((n, models[0].nv))
+        for t in range(calls):
+            state = pool.rollout(
                 models,
-                datas,
+                bare.datas,
                 current,
-                np.ascontiguousarray(control[:, t * k : (t + 1) * k]),
+                np.ascontiguousarray(bare.control[:, t * k : (t + 1) * k]),
                 initial_warmstart=warm,
-                state=out,
                 nstep=k,
-            )
-            warm = (out[:, -1, 10:] - out[:, -2, 10:]) / env.timestep
-            current = np.ascontiguousarray(out[:, -1])
+                skip_checks=skip_checks,
+                chunk_size=chunk_size,
+                **out,
+            )[0]
+            if t + 1 < calls:
+                warm = (state[:, -1, qvel:] - state[:, -2, qvel:]) / bare.timestep
+            current = np.ascontiguousarray(state[:, -1])
         return current
 
     return call
 
 
-def measure(n_tasks: int, steps: int, repeats: int, pool) -> list[dict]:
-    """All engines at one task count, timed in interleaved rounds (the host may be shared)."""
-    calls = {
-        "mjx": env_call("mjx", n_tasks, steps),
-        "mujoco_env": env_call("mujoco", n_tasks, steps),
-        "bare_rollout": bare_call(pool, n_tasks, steps),
-        "bare_rollout_per_step": bare_per_step_call(pool, n_tasks, steps),
-    }
-    engine = WalkerEnv(backend="mujoco").engine.host
-    first, times, host, finite = {}, {name: [] for name in calls}, [], {}
-    cpu_times = {name: [] for name in calls}
+def interleaved(calls: dict, repeats: int, after: Callable | None = None):
+    """A warm-up call of each, then ``repeats`` rounds of one call each (the host may be shared).
+
+    -> ``(first_call_s, wall_s, cpu_s)``, dicts by name; ``after(name, output, wall_s)`` sees every
+    timed call. CPU time is this process's (all its threads).
+    """
+    first, times, cpu = {}, {name: [] for name in calls}, {name: [] for name in calls}
     for name, call in calls.items():
         start = time.perf_counter()
         call()
         first[name] = time.perf_counter() - start
     for _ in range(repeats):
         for name, call in calls.items():
-            host_before = engine.host_seconds
             start, cpu_start = time.perf_counter(), time.process_time()
             out = call()
             times[name].append(time.perf_counter() - start)
-            cpu_times[name].append(time.process_time() - cpu_start)
-            if name == "mujoco_env":
-                host.append((engine.host_seconds - host_before) / times[name][-1])
-            if name in ("mjx", "mujoco_env"):
-                total, _, qpos = out
-                finite[name] = bool(
-                    np.isfinite(np.asarray(total)).all() & np.isfinite(np.asarray(qpos)).all()
-                )
+            cpu[name].append(time.process_time() - cpu_start)
+            if after is not None:
+                after(name, out, times[name][-1])
+    return first, times, cpu
+
+
+def measure(n_tasks: int, steps: int, repeats: int, pool, distinct: int | None = None) -> list[dict]:
+    """All engines at one task count, timed in interleaved rounds (the host may be shared)."""
+    bare = bare_inputs(n_tasks, steps, distinct)
+    engine = WalkerEnv(backend="mujoco").engine.host
+    native, host_seconds = env_call("mujoco", n_tasks, steps, distinct), [0.0]
+
+    def native_env():  # the host callback's time inside the call
+        before = engine.host_seconds
+        out = native()
+        host_seconds[0] = engine.host_seconds - before
+        return out
+
+    calls = {
+        "mjx": env_call("mjx", n_tasks, steps, distinct),
+        "native_env": native_env,
+        "bare_rollout": bare_call(pool, bare),
+        "bare_rollout_per_step": bare_call(pool, bare, nstep=WalkerEnv.frame_skip),
+    }
+    host, finite = [], {}
+
+    def after(name, out, seconds):
+        if name == "native_env":
+            host.append(host_seconds[0] / seconds)
+        if name in ("mjx", "native_env"):
+            total, _, qpos = out
+            finite[name] = bool(np.isfinite(np.asarray(total)).all() & np.isfinite(np.asarray(qpos)).all())
+
+    first, times, cpu_times = interleaved(calls, repeats, after)
     rows = []
     for name in calls:
-        extra = {"nthread": pool.nthread} if name.startswith("bare") else {}
-        if name == "mujoco_env":
+        extra: dict = {"distinct_tasks": distinct or n_tasks, "models": len({id(m) for m in bare.models})}
+        if name.startswith("bare"):
+            extra["nthread"] = pool.nthread
+        if name == "native_env":
             extra["host_callback_time_fraction"] = host
         if name in finite:
             extra["all_finite"] = finite[name]
@@ -201,12 +272,37 @@ def measure(n_tasks: int, steps: int, repeats: int, pool) -> list[dict]:
     return rows
 
 
+def record_head(benchmark: str, quick: bool = False) -> dict:
+    """The record's provenance: command, hardware, versions, the env's solver settings."""
+    return {
+        "benchmark": benchmark,
+        "quick": quick,
+        "command": common.command(),
+        "hardware": common.hardware(),
+        "versions": common.versions(MUJOCO_PACKAGES),
+        "load_average_at_start": os.getloadavg(),
+        "settings": {
+            k: getattr(WalkerEnv, k)
+            for k in ("timestep", "frame_skip", "iterations", "ls_iterations", "eulerdamp")
+        },
+    }
+
+
+def add_distinct(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument(
+        "--distinct",
+        type=int,
+        help="distinct tasks, each over tasks/D consecutive environments (default: all distinct)",
+    )
+
+
 def main(argv=None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--quick", action="store_true", help="small smoke run")
     parser.add_argument("--tasks", type=int, nargs="*", help=f"task counts (default {TASK_COUNTS})")
     parser.add_argument("--steps", type=int, help="env steps per timed call (default 25; quick 10)")
     parser.add_argument("--repeats", type=int, default=3)
+    add_distinct(parser)
     parser.add_argument(
         "--out", help="JSON path (default benchmarks/results/walker_native[_quick]_<backend>.json)"
     )
@@ -217,18 +313,7 @@ def main(argv=None) -> None:
     repeats = 1 if args.quick else args.repeats
     out = args.out or common.record_path(common.DEFAULT_OUT, "walker_native", args.quick)
     os.makedirs(os.path.dirname(os.path.abspath(out)), exist_ok=True)
-    record = {
-        "benchmark": "walker_native",
-        "quick": args.quick,
-        "command": common.command(),
-        "hardware": common.hardware(),
-        "versions": common.versions(MUJOCO_PACKAGES),
-        "settings": {
-            k: getattr(WalkerEnv, k)
-            for k in ("timestep", "frame_skip", "iterations", "ls_iterations", "eulerdamp")
-        },
-        "rows": [],
-    }
+    record = {**record_head("walker_native", args.quick), "distinct_tasks": args.distinct, "rows": []}
     print(json.dumps({k: record[k] for k in ("hardware", "versions")}))
     print(f"{'engine':<22} {'tasks':>6} {'K phys/s':>10} {'K phys/cpu-s':>13} {'best s':>8} {'first s':>8}")
 
@@ -246,12 +331,12 @@ def main(argv=None) -> None:
     pool = mj_rollout.Rollout(nthread=os.cpu_count())
     for n in counts:
         rows = {}
-        for r in measure(n, steps, repeats, pool):
+        for r in measure(n, steps, repeats, pool, args.distinct):
             rows[r["engine"]] = r["physics_steps_per_s"]
             rows[r["engine"] + "_cpu"] = r["physics_steps_per_cpu_s"]
             add(r)
         ratios[n] = {
-            f"native_env_over_{other}{suffix}": rows["mujoco_env" + suffix] / rows[other + suffix]
+            f"native_env_over_{other}{suffix}": rows["native_env" + suffix] / rows[other + suffix]
             for suffix in ("", "_cpu")
             for other in ("mjx", "bare_rollout", "bare_rollout_per_step")
         }
