@@ -9,6 +9,8 @@ the final validation NLL stay within 1% of float32's?
 
     python -m benchmarks.cnp_precision RUN [--steps N] [--out DIR]
 
+The record is ``DIR/cnp_precision_<run folder name>_<backend>.json``.
+
 ``--steps`` shortens both trainings (a multiple of the run's ``cnp.steps_per_chunk``).
 """
 
@@ -87,7 +89,7 @@ def main(argv=None) -> None:
         "table": table,
     }
     print(f"bf16 - f32 validation NLL: {bf16 - f32:+.4f} ({100 * (bf16 - f32) / abs(f32):+.2f}% of |f32|)")
-    common.write_record(args.out, "cnp_precision", record, quick=False)
+    common.write_record(args.out, f"cnp_precision_{args.run.resolve().name}", record, quick=False)
 
 
 if __name__ == "__main__":

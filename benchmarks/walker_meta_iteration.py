@@ -1,8 +1,11 @@
 """One Walker NoRML meta-iteration (the preset's 40 tasks x 25 rollouts, both phases, the
 second-order outer gradient and Adam) at horizons 200 and 1000, for 1 and 3 training seeds
-vmapped together (what ``--seeds 3`` runs), on the backend ``auto`` picks.
+vmapped together (what ``--seeds 3`` runs), on the backend ``auto`` picks or the one named.
 
-    python -m benchmarks.walker_meta_iteration [--quick] [--out DIR]
+    python -m benchmarks.walker_meta_iteration [--quick] [--out DIR] [--backend mjx|warp|mujoco]
+        [--horizons 200 1000] [--seeds 1 3]
+
+The record is ``walker_meta_iteration[_<backend>]_<jax backend>.json`` (no infix for ``auto``).
 
 The estimate printed beside each row is the meta-training time of the preset's 200 iterations.
 """
@@ -18,9 +21,11 @@ from experiments.walker import PRESETS
 from mwcnp_jax.norml import MetaTrainer
 
 
-def _iteration(horizon: int, n_seeds: int, tasks: int, rollouts: int, repeats: int) -> dict:
+def _iteration(
+    horizon: int, n_seeds: int, tasks: int, rollouts: int, repeats: int, backend: str = "auto"
+) -> dict:
     preset = PRESETS["paper"]
-    env = dataclasses.replace(preset.env, horizon=horizon)
+    env = dataclasses.replace(preset.env, horizon=horizon, backend=backend)
     cfg = dataclasses.replace(preset.norml, tasks_per_iteration=tasks, rollouts_per_task=rollouts)
     trainer = MetaTrainer(env, cfg)
     keys = jax.random.split(jax.random.PRNGKey(0), n_seeds)
@@ -30,20 +35,27 @@ def _iteration(horizon: int, n_seeds: int, tasks: int, rollouts: int, repeats: i
     return {"backend": env.resolved_backend, **timing}
 
 
-def run(quick: bool = False, out=common.DEFAULT_OUT) -> dict:
+def run(
+    quick: bool = False,
+    out=common.DEFAULT_OUT,
+    backend: str = "auto",
+    horizons: tuple[int, ...] | None = None,
+    seed_counts: tuple[int, ...] = (1, 3),
+) -> dict:
     """Every (horizon, seeds); the record is rewritten after each row, so a cut-off run keeps them."""
     tasks, rollouts = (
         (4, 4)
         if quick
         else (PRESETS["paper"].norml.tasks_per_iteration, PRESETS["paper"].norml.rollouts_per_task)
     )
-    horizons = (20, 50) if quick else (200, 1000)
+    horizons = horizons or ((20, 50) if quick else (200, 1000))
     repeats = 2 if quick else 3
+    name = "walker_meta_iteration" if backend == "auto" else f"walker_meta_iteration_{backend}"
     n_iterations = PRESETS["paper"].norml.n_iterations
     records = []
     for horizon in horizons:
-        for n_seeds in (1, 3):
-            timing = _iteration(horizon, n_seeds, tasks, rollouts, repeats)
+        for n_seeds in seed_counts:
+            timing = _iteration(horizon, n_seeds, tasks, rollouts, repeats, backend)
             records.append(
                 {"horizon": horizon, "n_seeds": n_seeds, "tasks": tasks, "rollouts": rollouts, **timing}
             )
@@ -51,7 +63,7 @@ def run(quick: bool = False, out=common.DEFAULT_OUT) -> dict:
                 f"[walker_meta_iteration] h{horizon}, {n_seeds} seeds: {common.fmt_s(timing['median_s'])}",
                 flush=True,
             )
-            common.write_record(out, "walker_meta_iteration", {"rows": records, "complete": False}, quick)
+            common.write_record(out, name, {"rows": records, "complete": False}, quick)
     rows = [
         [
             r["horizon"],
@@ -76,9 +88,14 @@ def run(quick: bool = False, out=common.DEFAULT_OUT) -> dict:
         rows,
     )
     record = {"rows": records, "complete": True, "table": table}
-    common.write_record(out, "walker_meta_iteration", record, quick)
+    common.write_record(out, name, record, quick)
     return record
 
 
 if __name__ == "__main__":
-    common.main(run, __doc__.splitlines()[0])
+    parser = common.parser(__doc__.splitlines()[0])
+    parser.add_argument("--backend", default="auto", choices=["auto", "mjx", "warp", "mujoco"])
+    parser.add_argument("--horizons", type=int, nargs="+", help="default 200 1000 (quick: 20 50)")
+    parser.add_argument("--seeds", type=int, nargs="+", default=[1, 3], help="seed counts")
+    args = parser.parse_args()
+    run(args.quick, args.out, args.backend, tuple(args.horizons or ()), tuple(args.seeds))
