@@ -20,7 +20,11 @@ variants (same parameters, same batches, the same guarded Adam update, ``CNPTrai
   float32);
 * ``recomputed``: ``CNP.loss`` under ``jax.checkpoint``, saving nothing (``all``) or only the
   matmul outputs (``dots``) for the backward pass, which recomputes the rest (the HBM floor
-  printed beside them still counts stored activations, so it is not their floor).
+  printed beside them still counts stored activations, so it is not their floor);
+* ``fused encoder (Pallas)`` (GPU only): ``CNP.loss`` with each task's latent (the encoder MLP
+  and the masked mean over its context) from one Pallas kernel per block of tasks, whose
+  ``custom_vjp`` backward is a Pallas kernel too, recomputing the encoder activations in the
+  kernel instead of storing them (``pallas_encoder.py``; the floor printed still counts them).
 
     python -m benchmarks.cnp_throughput [--quick] [--out DIR]
 """
@@ -35,10 +39,12 @@ import numpy as np
 import optax
 
 from benchmarks import common
+from benchmarks.pallas_encoder import fused_latent
 from mwcnp_jax.cnp import (
     CNP,
     CNPBatch,
     CNPConfig,
+    CNPModel,
     CNPTrainer,
     CNPTrainState,
     fit_normalizer,
@@ -131,6 +137,29 @@ def concatenated_latent_loss(cnp: CNP, net, norm, batch: CNPBatch, dtype) -> jax
     return loss + cnp.cfg.termination_weight * jnp.mean(task_mean(bce))
 
 
+class GivenLatentCNP(CNP):
+    """A ``CNP`` whose ``latent`` of a "context" is that context: its loss takes a batch whose
+    context is the tasks' latents ``[tasks, latent_dim]``, computed elsewhere."""
+
+    def latent(self, model: CNPModel, context) -> jax.Array:
+        return context
+
+
+def fused_encoder_loss(
+    cnp: CNP, model: CNPModel, batch: CNPBatch, dtype, tasks_per_program: int = 16, interpret=None
+) -> jax.Array:
+    """``CNP.loss`` with the task latents from :func:`pallas_encoder.fused_latent` (matmul inputs
+    in ``dtype``, ``tasks_per_program`` tasks per kernel program); the decoder, termination head
+    and loss are the library's."""
+    ctx, norm = batch.context, model.normalizer
+    x = jnp.concatenate(
+        [*cnp._inputs(norm, ctx.obs, ctx.action), cnp._standardised_delta(norm, ctx.obs, ctx.next_obs)], -1
+    )
+    (enc,) = _mlps(model.net["encoder"])
+    latent = fused_latent(enc, x, ctx.mask, dtype, tasks_per_program, interpret)
+    return GivenLatentCNP(cnp.obs_dim, cnp.act_dim, cnp.cfg).loss(model, batch._replace(context=latent))
+
+
 def packed_sample_batch(key, packed, n_valid, n_rows, cfg: CNPConfig, obs_dim: int, act_dim: int):
     """``sample_batch`` with the same random draws from one packed ``[rows, M, 2 obs + act + 1]``
     array."""
@@ -167,14 +196,22 @@ def update_with(trainer: CNPTrainer, state: CNPTrainState, loss_of_net):
 
 
 def variant_step(
-    trainer: CNPTrainer, concatenated: bool, packed: bool, dtype=jnp.float32, remat: str | None = None
+    trainer: CNPTrainer,
+    concatenated: bool,
+    packed: bool,
+    dtype=jnp.float32,
+    remat: str | None = None,
+    fused_encoder: bool = False,
 ):
     """A jitted ``(state, key, data, packed_data) -> (state, metrics)`` like ``CNPTrainer.step``:
-    ``CNP.loss`` or its concatenated-latent form (in ``dtype``), on a batch drawn by
+    ``CNP.loss``, its concatenated-latent form (in ``dtype``) or, with ``fused_encoder``, its form
+    with the latents from the Pallas encoder (:func:`fused_encoder_loss`), on a batch drawn by
     ``sample_batch`` or its packed form (the same draws); with ``remat`` (a key of
     ``REMAT_POLICIES``) the loss is wrapped in ``jax.checkpoint``, trading stored activations
     for recomputation in the backward pass."""
     cnp = trainer.cnp
+    if concatenated and fused_encoder:
+        raise ValueError("concatenated and fused_encoder are two different losses")
 
     def step(state: CNPTrainState, key, data, packed_data):
         if packed:
@@ -186,6 +223,10 @@ def variant_step(
         if concatenated:
             norm = state.model.normalizer
             loss_of_net = lambda net: concatenated_latent_loss(cnp, net, norm, batch, dtype)
+        elif fused_encoder:
+            loss_of_net = lambda net: fused_encoder_loss(
+                cnp, dataclasses.replace(state.model, net=net), batch, dtype
+            )
         else:
             loss_of_net = lambda net: cnp.loss(dataclasses.replace(state.model, net=net), batch)
         if remat is not None:
@@ -297,13 +338,21 @@ def time_library(obs_dim, act_dim, batch_tasks, repeats, precision=None, compute
 
 
 def time_variant(
-    obs_dim, act_dim, batch_tasks, repeats, concatenated, packed, compute_dtype="float32", remat=None
+    obs_dim,
+    act_dim,
+    batch_tasks,
+    repeats,
+    concatenated,
+    packed,
+    compute_dtype="float32",
+    remat=None,
+    fused_encoder=False,
 ):
     """Time :func:`variant_step`; records ``|loss - float32 library loss|`` on one shared batch."""
     normalizer, data = synthetic(obs_dim, act_dim)
     trainer = CNPTrainer(CNP(obs_dim, act_dim, cnp_config(batch_tasks, compute_dtype)))
     packed_data = pack(data) if packed else None
-    step = variant_step(trainer, concatenated, packed, jnp.dtype(compute_dtype), remat)
+    step = variant_step(trainer, concatenated, packed, jnp.dtype(compute_dtype), remat, fused_encoder)
     state0 = trainer.init(jax.random.PRNGKey(0), normalizer)
     f32_trainer = CNPTrainer(CNP(obs_dim, act_dim, cnp_config(batch_tasks)))
     _, m_lib = jax.jit(f32_trainer.step)(state0, jax.random.PRNGKey(123), data)
@@ -414,6 +463,18 @@ def run(quick: bool = False, out=common.DEFAULT_OUT) -> dict:
             )
             for policy in REMAT_POLICIES
             for name, dtype, nbytes in (("f32", "float32", 4), ("bf16", "bfloat16", 2))
+        ),
+        *(
+            (
+                f"library loss, fused encoder (Pallas), {name}",
+                lambda dtype=dtype: time_variant(
+                    obs_dim, act_dim, b, reps, False, False, dtype, fused_encoder=True
+                ),
+                True,
+                nbytes,
+            )
+            # interpreted off a GPU: far too slow to time
+            for name, dtype, nbytes in ((("f32", "float32", 4), ("bf16", "bfloat16", 2)) if gpu else ())
         ),
     ]
     if not gpu:  # bf16 matmuls are emulated on this CPU: not informative, and slow

@@ -78,17 +78,33 @@ def test_cnp_update_on_a_nan_batch_is_skipped_and_counted(walker_dims_batch):
     assert not bool(metrics["update_skipped"])
 
 
-def test_concatenated_latent_loss_is_the_library_loss(walker_dims_batch):
-    trainer, state, _, batch = walker_dims_batch
+def assert_library_loss_and_gradients(trainer, state, batch, loss_of_net):
+    """``loss_of_net(net)`` and its gradients are ``CNP.loss``'s on ``batch``."""
     library = lambda net: trainer.cnp.loss(dataclasses.replace(state.model, net=net), batch)
-    written_out = lambda net: bench.concatenated_latent_loss(
-        trainer.cnp, net, state.model.normalizer, batch, jnp.float32
-    )
     want, want_grad = jax.jit(jax.value_and_grad(library))(state.model.net)
-    got, got_grad = jax.jit(jax.value_and_grad(written_out))(state.model.net)
+    got, got_grad = jax.jit(jax.value_and_grad(loss_of_net))(state.model.net)
     np.testing.assert_allclose(got, want, rtol=1e-5)
     for a, b in zip(jax.tree_util.tree_leaves(got_grad), jax.tree_util.tree_leaves(want_grad), strict=True):
         np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-6)
+
+
+def test_concatenated_latent_loss_is_the_library_loss(walker_dims_batch):
+    trainer, state, _, batch = walker_dims_batch
+    written_out = lambda net: bench.concatenated_latent_loss(
+        trainer.cnp, net, state.model.normalizer, batch, jnp.float32
+    )
+    assert_library_loss_and_gradients(trainer, state, batch, written_out)
+
+
+def test_fused_encoder_loss_is_the_library_loss(walker_dims_batch):
+    """The Pallas encoder kernels (forward and recomputing backward), interpreted on this CPU;
+    the test sizes exercise the padding (40 inputs, 8 latents, 3-5 context points, 4 tasks in
+    blocks of 2 tasks per program)."""
+    trainer, state, _, batch = walker_dims_batch
+    fused = lambda net: bench.fused_encoder_loss(
+        trainer.cnp, dataclasses.replace(state.model, net=net), batch, jnp.float32, 2, interpret=True
+    )
+    assert_library_loss_and_gradients(trainer, state, batch, fused)
 
 
 def test_packed_gather_draws_the_library_batch(walker_dims_batch):
