@@ -473,8 +473,9 @@ def run(quick: bool = False, out=common.DEFAULT_OUT) -> dict:
                 True,
                 nbytes,
             )
-            # interpreted off a GPU: far too slow to time
-            for name, dtype, nbytes in ((("f32", "float32", 4), ("bf16", "bfloat16", 2)) if gpu else ())
+            # interpreted off a GPU: far too slow to time; f32 does not compile with Triton on an
+            # H100 (393 KB of shared memory asked, 227 KB there), bf16 does
+            for name, dtype, nbytes in ((("bf16", "bfloat16", 2),) if gpu else ())
         ),
     ]
     if not gpu:  # bf16 matmuls are emulated on this CPU: not informative, and slow

@@ -27,7 +27,8 @@ from jax.experimental.pallas import triton as pltriton
 F32 = jnp.float32
 CONTRACT_ROWS = (((0,), (0,)), ((), ()))  # a^T b
 CONTRACT_COLS = (((1,), (1,)), ((), ()))  # a b^T
-TRITON = pltriton.CompilerParams()  # not Mosaic GPU, the default GPU lowering of jax 0.10's pallas_call
+TRITON = pltriton.CompilerParams(num_stages=1)  # Triton, not Mosaic GPU (jax 0.10+ default); no
+# software pipelining: its buffers of the loop's loads exceeded the H100's shared memory
 
 
 def _size(n: int) -> int:
