@@ -296,7 +296,7 @@ def _run_chunks(
     chunk's summary first, given the chunk's wall time as ``seconds``) join ``history``, the
     checkpoint (``host_state`` with the progress) and the jsonl log are rewritten, and
     ``progress`` prints the chunk's line with the time left. ``postfix(rows[0])`` is the bar's
-    postfix dict.
+    postfix dict. The summary row also records the source's git state (``git``) at that chunk.
     """
     n_chunks = chunks.stop
     progress = progress or RunProgress((stage,))
@@ -311,6 +311,7 @@ def _run_chunks(
             start = time.perf_counter()
             state, host_state, rows = run_chunk(state, chunk)
             rows[0]["seconds"] = time.perf_counter() - start
+            rows[0]["git"] = provenance.git_commit()  # a resumed run's chunks may differ
             history.extend(rows)
             save_checkpoint(ckpt_path, host_state, {"chunks_done": chunk + 1, "history": history})
             _write_jsonl(jsonl_path, history)
@@ -765,7 +766,7 @@ def _run_stages(
     report.learning_curve(meta_history, cfg.env.name, out / "figures")
     seconds["report"] = time.perf_counter() - start
     record["stage_seconds"] = seconds
-    record["provenance"] = origin
+    record["provenance"] = {**origin, "chunk_sources": provenance.sources(meta_history, cnp_history)}
     record["device_memory"] = provenance.device_memory()
     atomic_write_text(out / "results.md", report.markdown_table(record, spec))
     atomic_write_json(out / "results.json", record)

@@ -78,6 +78,19 @@ def git_commit(root: Path = SOURCE_ROOT) -> dict | None:
     return {"commit": commit, "dirty": dirty}
 
 
+def sources(*histories: list[dict]) -> list[dict]:
+    """The distinct ``git`` states (:func:`git_commit`) that the chunk rows of the given stage
+    histories were computed at, in the order they first appear: a resumed run's chunks may
+    come from several commits, or from edited sources (``dirty``)."""
+    seen: list[dict] = []
+    for history in histories:
+        for row in history:
+            state = row.get("git") if "chunk" in row else None
+            if state is not None and state not in seen:
+                seen.append(state)
+    return seen
+
+
 def provenance(run_command: str | None = None) -> dict:
     """``{"command", "git", "versions", "devices"}``; ``run_command`` defaults to this process's."""
     return {

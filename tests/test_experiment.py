@@ -78,8 +78,15 @@ def test_a_run_reports_its_table_folder_and_provenance(finished_run):
     assert origin["versions"]["jax"] == jax.__version__ and origin["versions"]["python"]
     assert origin["devices"]["backend"] == "cpu" and origin["devices"]["n_devices"] >= 1
     git = subprocess.run(["git", "-C", str(ROOT), "rev-parse", "HEAD"], capture_output=True, text=True)
-    if git.returncode == 0:  # a git checkout: the run names its commit
+    if git.returncode == 0:  # a git checkout: the run names its commit, and so does every chunk
         assert origin["git"]["commit"] == git.stdout.strip() and isinstance(origin["git"]["dirty"], bool)
+        assert [source["commit"] for source in origin["chunk_sources"]] == [git.stdout.strip()]
+        chunks = [
+            json.loads(line)
+            for name in ("meta_train", "cnp")
+            for line in (finished_run / "logs" / f"{name}.jsonl").read_text().splitlines()
+        ]
+        assert all(row["git"] in origin["chunk_sources"] for row in chunks if "chunk" in row)
 
 
 def test_quick_run_writes_the_results_contract(finished_run):
@@ -424,3 +431,12 @@ def test_cnp_precision_trains_both_dtypes_beside_a_finished_run(finished_run, tm
     assert (
         sorted((p.relative_to(finished_run), p.stat().st_mtime_ns) for p in finished_run.rglob("*")) == before
     )
+
+
+def test_chunk_sources_lists_each_git_state_once_in_order():
+    from mwcnp_jax.provenance import sources
+
+    a, b = {"commit": "a", "dirty": False}, {"commit": "b", "dirty": True}
+    meta = [{"chunk": 0, "git": a}, {"iteration": 0, "seed": 0}, {"chunk": 1, "git": b}]
+    cnp = [{"step": 0, "validation_nll": 1.0}, {"chunk": 0, "git": b}, {"chunk": 1}]  # older rows: no git
+    assert sources(meta, cnp) == [a, b] and sources([], []) == []
