@@ -3,9 +3,11 @@ second-order outer gradient and Adam) at horizons 200 and 1000, for 1 and 3 trai
 vmapped together (what ``--seeds 3`` runs), on the backend ``auto`` picks or the one named.
 
     python -m benchmarks.walker_meta_iteration [--quick] [--out DIR] [--backend mjx|warp|mujoco]
-        [--horizons 200 1000] [--seeds 1 3]
+        [--horizons 200 1000] [--seeds 1 3] [--tag NAME]
 
-The record is ``walker_meta_iteration[_<backend>]_<jax backend>.json`` (no infix for ``auto``).
+The record is ``walker_meta_iteration[_<backend>][_<tag>]_<jax backend>.json`` (no backend infix
+for ``auto``); ``--tag`` keeps apart records of the same code under other settings (for example
+``XLA_FLAGS``, which the record's ``environment`` entry names).
 
 The estimate printed beside each row is the meta-training time of the preset's 200 iterations.
 """
@@ -13,6 +15,7 @@ The estimate printed beside each row is the meta-training time of the preset's 2
 from __future__ import annotations
 
 import dataclasses
+import os
 
 import jax
 
@@ -41,6 +44,7 @@ def run(
     backend: str = "auto",
     horizons: tuple[int, ...] | None = None,
     seed_counts: tuple[int, ...] = (1, 3),
+    tag: str | None = None,
 ) -> dict:
     """Every (horizon, seeds); the record is rewritten after each row, so a cut-off run keeps them."""
     tasks, rollouts = (
@@ -50,7 +54,9 @@ def run(
     )
     horizons = horizons or ((20, 50) if quick else (200, 1000))
     repeats = 2 if quick else 3
-    name = "walker_meta_iteration" if backend == "auto" else f"walker_meta_iteration_{backend}"
+    name = "_".join(
+        ["walker_meta_iteration", *([backend] if backend != "auto" else []), *([tag] if tag else [])]
+    )
     n_iterations = PRESETS["paper"].norml.n_iterations
     records = []
     for horizon in horizons:
@@ -87,7 +93,12 @@ def run(
         ],
         rows,
     )
-    record = {"rows": records, "complete": True, "table": table}
+    record = {
+        "rows": records,
+        "complete": True,
+        "table": table,
+        "environment": {k: os.environ[k] for k in ("XLA_FLAGS",) if k in os.environ},
+    }
     common.write_record(out, name, record, quick)
     return record
 
@@ -97,5 +108,6 @@ if __name__ == "__main__":
     parser.add_argument("--backend", default="auto", choices=["auto", "mjx", "warp", "mujoco"])
     parser.add_argument("--horizons", type=int, nargs="+", help="default 200 1000 (quick: 20 50)")
     parser.add_argument("--seeds", type=int, nargs="+", default=[1, 3], help="seed counts")
+    parser.add_argument("--tag", help="a name for the record of a variant setting")
     args = parser.parse_args()
-    run(args.quick, args.out, args.backend, tuple(args.horizons or ()), tuple(args.seeds))
+    run(args.quick, args.out, args.backend, tuple(args.horizons or ()), tuple(args.seeds), args.tag)
