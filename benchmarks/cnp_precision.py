@@ -23,9 +23,9 @@ import time
 from pathlib import Path
 
 from benchmarks import common
-from mwcnp_jax.io import read_json
+from mwcnp_jax.io import FileFormatError, read_json
 from mwcnp_jax.pipeline import cnp_stage
-from mwcnp_jax.runs import config_sections
+from mwcnp_jax.runs import config_sections, run_seeds
 
 DTYPES = ("float32", "bfloat16")
 
@@ -54,7 +54,10 @@ def main(argv=None) -> None:
     parser.add_argument("--steps", type=int, help="CNP steps per training (default: the run's)")
     parser.add_argument("--out", type=Path, default=common.DEFAULT_OUT)
     args = parser.parse_args(argv)
-    config = read_json(args.run / "config.json", "run config")
+    try:
+        config = read_json(args.run / "config.json", "run config")
+    except (FileFormatError, OSError) as err:
+        parser.exit(2, f"error: cannot read the config of run {args.run}: {err}\n")
     if not (args.run / "dataset").is_dir():
         parser.exit(2, f"error: {args.run} has no dataset/ folder to train on\n")
     sections = config_sections(config)
@@ -63,7 +66,7 @@ def main(argv=None) -> None:
         if args.steps % cnp_cfg.steps_per_chunk:
             parser.exit(2, f"error: --steps must be a multiple of {cnp_cfg.steps_per_chunk}\n")
         cnp_cfg = dataclasses.replace(cnp_cfg, n_steps=args.steps)
-    seeds = tuple(range(config["seed"], config["seed"] + config["seeds"]))
+    seeds = run_seeds(config)
     results = [train(args.run, cnp_cfg, env, norml, seeds, dtype) for dtype in DTYPES]
     f32, bf16 = (r["validation_nll"] for r in results)
     table = common.print_table(
@@ -79,16 +82,17 @@ def main(argv=None) -> None:
             for r in results
         ],
     )
+    relative = (bf16 - f32) / abs(f32)
     record = {
         "run": str(args.run),
         "n_steps": cnp_cfg.n_steps,
         "seeds": list(seeds),
         "results": results,
         "nll_difference_bf16_minus_f32": bf16 - f32,
-        "nll_relative_difference": (bf16 - f32) / abs(f32),
+        "nll_relative_difference": relative,
         "table": table,
     }
-    print(f"bf16 - f32 validation NLL: {bf16 - f32:+.4f} ({100 * (bf16 - f32) / abs(f32):+.2f}% of |f32|)")
+    print(f"bf16 - f32 validation NLL: {bf16 - f32:+.4f} ({100 * relative:+.2f}% of |f32|)")
     common.write_record(args.out, f"cnp_precision_{args.run.resolve().name}", record, quick=False)
 
 

@@ -108,7 +108,7 @@ def _rows(n_rows: int, width: int) -> pl.BlockSpec:
     return pl.BlockSpec((n_rows, width), lambda g: (g, 0))
 
 
-def _specs(tasks: int, n_context: int, x, wt, ws, bs) -> list[pl.BlockSpec]:
+def _specs(tasks: int, n_context: int, x, ws, bs) -> list[pl.BlockSpec]:
     rows = tasks * n_context
     return [_rows(rows, x.shape[1]), _rows(rows, 1), *map(_whole, ws), *map(_whole, bs)]
 
@@ -125,7 +125,7 @@ def _latent_fwd(config, ws, bs, x, wt):
         functools.partial(_forward_kernel, len(ws), tasks, n_context, dtype),
         out_shape=jax.ShapeDtypeStruct((n_tasks, width), F32),
         grid=(n_tasks // tasks,),
-        in_specs=_specs(tasks, n_context, x, wt, ws, bs),
+        in_specs=_specs(tasks, n_context, x, ws, bs),
         out_specs=_rows(tasks, width),
         interpret=interpret,
         compiler_params=TRITON,
@@ -141,7 +141,7 @@ def _latent_bwd(config, residuals, g):
     out_shape = [jax.ShapeDtypeStruct((programs * w.shape[0], w.shape[1]), F32) for w in ws] + [
         jax.ShapeDtypeStruct((programs, b.shape[1]), F32) for b in bs
     ]
-    specs = _specs(tasks, n_context, x, wt, ws, bs)
+    specs = _specs(tasks, n_context, x, ws, bs)
     parts = pl.pallas_call(
         functools.partial(_backward_kernel, len(ws), tasks, n_context, dtype),
         out_shape=out_shape,

@@ -21,6 +21,7 @@ import jax
 
 from benchmarks import common
 from experiments.walker import PRESETS
+from mwcnp_jax.envs.walker import BACKENDS
 from mwcnp_jax.norml import MetaTrainer
 
 
@@ -58,6 +59,7 @@ def run(
         ["walker_meta_iteration", *([backend] if backend != "auto" else []), *([tag] if tag else [])]
     )
     n_iterations = PRESETS["paper"].norml.n_iterations
+    environment = {k: os.environ[k] for k in ("XLA_FLAGS",) if k in os.environ}
     records = []
     for horizon in horizons:
         for n_seeds in seed_counts:
@@ -69,7 +71,9 @@ def run(
                 f"[walker_meta_iteration] h{horizon}, {n_seeds} seeds: {common.fmt_s(timing['median_s'])}",
                 flush=True,
             )
-            common.write_record(out, name, {"rows": records, "complete": False}, quick)
+            common.write_record(
+                out, name, {"rows": records, "complete": False, "environment": environment}, quick
+            )
     rows = [
         [
             r["horizon"],
@@ -97,7 +101,7 @@ def run(
         "rows": records,
         "complete": True,
         "table": table,
-        "environment": {k: os.environ[k] for k in ("XLA_FLAGS",) if k in os.environ},
+        "environment": environment,
     }
     common.write_record(out, name, record, quick)
     return record
@@ -105,7 +109,7 @@ def run(
 
 if __name__ == "__main__":
     parser = common.parser(__doc__.splitlines()[0])
-    parser.add_argument("--backend", default="auto", choices=["auto", "mjx", "warp", "mujoco"])
+    parser.add_argument("--backend", default="auto", choices=BACKENDS)
     parser.add_argument("--horizons", type=int, nargs="+", help="default 200 1000 (quick: 20 50)")
     parser.add_argument("--seeds", type=int, nargs="+", default=[1, 3], help="seed counts")
     parser.add_argument("--tag", help="a name for the record of a variant setting")

@@ -49,6 +49,11 @@ def config_sections(record: dict) -> dict:
     }
 
 
+def run_seeds(record: dict) -> tuple[int, ...]:
+    """The training seeds of a run's ``config.json`` ``record``."""
+    return tuple(range(record["seed"], record["seed"] + record["seeds"]))
+
+
 def config_from_record(record: dict, spec) -> Any:
     """The :class:`mwcnp_jax.config.ExperimentConfig` a run's ``config.json`` ``record``
     describes, with the experiment's ``spec`` (not part of the file)."""
@@ -73,7 +78,7 @@ def load_run(path: str | Path) -> Run:
     config = read_json(path / "config.json", "run config")
     sections = config_sections(config)
     env, norml, cnp_cfg = sections["env"], sections["norml"], sections["cnp"]
-    seeds = tuple(range(config["seed"], config["seed"] + config["seeds"]))
+    seeds = run_seeds(config)
     n_chunks = {
         "meta.ckpt": norml.n_iterations // config["meta_chunk_iterations"],
         "cnp.ckpt": cnp_cfg.n_steps // cnp_cfg.steps_per_chunk,

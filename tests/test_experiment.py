@@ -440,3 +440,12 @@ def test_chunk_sources_lists_each_git_state_once_in_order():
     meta = [{"chunk": 0, "git": a}, {"iteration": 0, "seed": 0}, {"chunk": 1, "git": b}]
     cnp = [{"step": 0, "validation_nll": 1.0}, {"chunk": 0, "git": b}, {"chunk": 1}]  # older rows: no git
     assert sources(meta, cnp) == [a, b] and sources([], []) == []
+
+
+def test_cnp_precision_refuses_a_folder_without_a_run_in_one_line(tmp_path, capsys):
+    from benchmarks import cnp_precision
+
+    with pytest.raises(SystemExit) as exit_:
+        cnp_precision.main([str(tmp_path / "missing")])
+    err = capsys.readouterr().err
+    assert exit_.value.code == 2 and "cannot read the config of run" in err and len(err.splitlines()) == 1
