@@ -16,6 +16,7 @@ import pytest
 from walker_helpers import CONVERGED_SOLVER, CONVERGED_TOL, sampled_and_corner_tasks, scan_rollout
 
 from mwcnp_jax.envs.walker import WalkerEnv
+from mwcnp_jax.norml import MetaTrainer, NormlConfig
 
 warp_installed = pytest.importorskip("mujoco.mjx.warp").WARP_INSTALLED
 pytestmark = pytest.mark.skipif(not warp_installed, reason="warp-lang is not installed")
@@ -50,3 +51,30 @@ def test_warp_matches_native_under_nested_vmap():
         assert error < CONVERGED_TOL[name], (name, error)
     # The tasks differ from each other by far more than the tolerance.
     assert np.abs(got[0][0, 0] - got[0][1, 0]).max() > 100 * CONVERGED_TOL["qpos"]
+
+
+def test_meta_trainer_step_on_warp_matches_mjx():
+    """The whole NoRML meta-iteration (2 seeds vmapped, both phases, the second-order outer
+    gradient) runs on Warp and, with the converged solver on both engines, gives MJX-JAX's
+    pre- and post-update returns from the same keys."""
+    cfg = NormlConfig(
+        gamma=0.99,
+        inner_lr=1e-3,
+        tasks_per_iteration=2,
+        rollouts_per_task=2,
+        policy_hidden=(8,),
+        advantage_hidden=(8,),
+        log_std_init=-1.0,
+    )
+    keys = jax.random.split(jax.random.PRNGKey(0), 2)
+    returns = {}
+    for backend in ("mjx", "warp"):
+        trainer = MetaTrainer(WalkerEnv(**CONVERGED_SOLVER, backend=backend, horizon=10), cfg)
+        step = jax.jit(jax.vmap(lambda s, k, t=trainer: t.step(s, k)[:2]))
+        state, metrics = step(jax.vmap(trainer.init)(keys), keys)
+        assert (np.asarray(state.iteration) == 1).all() and not np.asarray(metrics["update_skipped"]).any()
+        assert np.isfinite(np.asarray(metrics["outer_loss"])).all()
+        returns[backend] = np.stack(
+            [np.asarray(metrics[k]) for k in ("pre_update_return", "post_update_return")]
+        )
+    np.testing.assert_allclose(returns["warp"], returns["mjx"], rtol=1e-3, atol=1e-3)
