@@ -77,7 +77,7 @@ def pins(path: Path) -> dict[str, str]:
 @pytest.mark.parametrize("name", ["constraints.txt", "constraints-gpu.txt"])
 def test_constraint_pins_lie_within_the_declared_bounds(name):
     pinned = pins(ROOT / name)
-    declared = {**RUNTIME, **EXTRAS["dev"]}
+    declared = {**RUNTIME, **EXTRAS["dev"], **EXTRAS["gpu"]}
     for dist in ("jax", "flax", "optax", "numpy", "mujoco", "mujoco-mjx", "tyro"):
         assert dist in pinned, f"{name} pins no {dist}"
     outside = {d: v for d, v in pinned.items() if d in declared and v not in declared[d].specifier}

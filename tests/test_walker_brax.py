@@ -23,6 +23,7 @@ from mwcnp_jax.envs.walker.brax_env import (
     tiled_task_ids,
     walker_randomization_fn,
 )
+from mwcnp_jax.envs.walker.env import resolve_backend
 
 TASK_IDS = np.array([0, 1, 2, 3])
 EPISODE_LENGTH = 3
@@ -55,8 +56,7 @@ def test_interface_and_shapes(setup):
     assert isinstance(env, Env) and wrapped.unwrapped is env
     assert (env.observation_size, env.action_size) == (17, 6)
     # The engine the steps really use: the walker's, "auto" resolved for this process.
-    expected = "mujoco" if jax.default_backend() == "cpu" else "mjx"
-    assert env.backend == env.walker.resolved_backend == expected
+    assert env.backend == env.walker.resolved_backend == resolve_backend("auto")
     assert BraxWalker(WalkerEnv(backend="mjx")).backend == "mjx"
     assert wrapped.observation_size == 17 and wrapped.action_size == 6
     assert isinstance(env.sys, WalkerParams) and env.sys.body_mass.shape == (8,)

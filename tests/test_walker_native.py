@@ -81,7 +81,12 @@ def native_fast(tasks):
 
 def test_backend_resolution():
     assert WalkerEnv().backend == "auto"
-    expected = "mujoco" if jax.default_backend() == "cpu" else "mjx"
+    # auto: native MuJoCo on a CPU; on an NVIDIA GPU Warp where warp-lang is installed, else MJX.
+    nvidia = "nvidia" in jax.devices()[0].device_kind.lower()
+    if jax.default_backend() == "cpu":
+        expected = "mujoco"
+    else:
+        expected = "warp" if nvidia and mjx_warp.WARP_INSTALLED else "mjx"
     assert WalkerEnv().resolved_backend == expected
     assert MJX.resolved_backend == "mjx" and NATIVE.resolved_backend == "mujoco"
     # The engine is picked once, at construction; equality and hashing ignore it.

@@ -4,8 +4,9 @@ The model and its task distribution are in ``model.py``, the rules (observation,
 termination, reset, divergence guard) in ``rules.py``, the physics engines in ``mjx_engine.py``
 (MJX: its JAX and its Warp implementations) and ``native.py`` (native MuJoCo through a host
 callback). The engine is chosen once, when the env is built, from ``backend``: ``"mjx"``,
-``"mujoco"``, ``"warp"`` or ``"auto"`` (default:
-``"mujoco"`` when ``jax.default_backend() == "cpu"``, else ``"mjx"``); ``env.engine`` is it.
+``"mujoco"``, ``"warp"`` or ``"auto"`` (default: ``"mujoco"`` when
+``jax.default_backend() == "cpu"``, ``"warp"`` on an NVIDIA GPU with warp-lang installed, else
+``"mjx"``: :func:`resolve_backend`); ``env.engine`` is it.
 Task ``i`` draws from ``fold_in(PRNGKey(task_seed), i)``, so a task's parameters do not depend
 on which other tasks are asked for.
 """
@@ -30,10 +31,15 @@ BACKENDS = ("mjx", "mujoco", "warp", "auto")
 
 
 def resolve_backend(backend: str) -> str:
-    """``backend`` with "auto" resolved for this process's default JAX device."""
+    """``backend`` with "auto" resolved for this process's default JAX device: the fastest
+    measured engine there (``benchmarks/RESULTS.md`` sections 5b, 5e, 5f): native MuJoCo on a
+    CPU, Warp on an NVIDIA GPU where warp-lang is installed, else MJX's JAX implementation."""
     if backend != "auto":
         return backend
-    return "mujoco" if jax.default_backend() == "cpu" else "mjx"
+    if jax.default_backend() == "cpu":
+        return "mujoco"
+    nvidia = "nvidia" in jax.devices()[0].device_kind.lower()
+    return "warp" if nvidia and mjx_warp.WARP_INSTALLED else "mjx"
 
 
 @dataclasses.dataclass(frozen=True)
@@ -68,7 +74,8 @@ class WalkerEnv(Environment):
     """Held-out target tasks of the evaluation."""
     backend: Literal["auto", "mjx", "mujoco", "warp"] = "auto"
     """Physics engine: mjx (MJX's JAX implementation), mujoco (the native C engine via a host
-    callback), warp (MJX's Warp implementation) or auto (mujoco on a CPU, else mjx)."""
+    callback), warp (MJX's Warp implementation) or auto (mujoco on a CPU, warp on an NVIDIA GPU
+    where warp-lang is installed, else mjx)."""
     warp_max_worlds: int = 16384
     """warp only: the most environments one step holds (its contact buffer)."""
 
