@@ -296,7 +296,8 @@ def _run_chunks(
     chunk's summary first, given the chunk's wall time as ``seconds``) join ``history``, the
     checkpoint (``host_state`` with the progress) and the jsonl log are rewritten, and
     ``progress`` prints the chunk's line with the time left. ``postfix(rows[0])`` is the bar's
-    postfix dict. The summary row also records the source's git state (``git``) at that chunk.
+    postfix dict. The summary row also records the source's git state (``git``) and the device
+    kind (``device``) of that chunk.
     """
     n_chunks = chunks.stop
     progress = progress or RunProgress((stage,))
@@ -311,7 +312,9 @@ def _run_chunks(
             start = time.perf_counter()
             state, host_state, rows = run_chunk(state, chunk)
             rows[0]["seconds"] = time.perf_counter() - start
-            rows[0]["git"] = provenance.git_commit()  # a resumed run's chunks may differ
+            # A resumed run's chunks may come from other sources or machines.
+            rows[0]["git"] = provenance.git_commit()
+            rows[0]["device"] = provenance.devices()["device_kind"]
             history.extend(rows)
             save_checkpoint(ckpt_path, host_state, {"chunks_done": chunk + 1, "history": history})
             _write_jsonl(jsonl_path, history)
@@ -408,7 +411,8 @@ def meta_train_stage(
             diagnostics_every,
             norml_cfg.n_iterations - 1,
         )
-        return state, host_state, [_chunk_summary(metrics, chunk), *rows]
+        summary = {**_chunk_summary(metrics, chunk), "physics_backend": physics_backend(env)}
+        return state, host_state, [summary, *rows]
 
     state = _run_chunks(
         "meta-train",
@@ -426,6 +430,12 @@ def meta_train_stage(
     for writer in writers:
         writer.finish()
     return state.params, history
+
+
+def physics_backend(env: Environment) -> str | None:
+    """The physics engine ``env`` steps with (the Walker's ``backend`` with "auto" resolved on
+    this machine); None for an environment with a single engine."""
+    return getattr(env, "resolved_backend", None)
 
 
 def _append_log(
@@ -740,7 +750,9 @@ def _run_stages(
     _setup_logging(out)
     log.info("%s run in %s (%s)", cfg.env.name, out, "resuming" if resuming else "new")
     mesh = batch_mesh()
-    log.info("seeds %s on %d device(s): %s", seeds, len(devices), devices)
+    log.info(
+        "seeds %s on %d device(s): %s; physics: %s", seeds, len(devices), devices, physics_backend(cfg.env)
+    )
     if trained is not None:
         meta_params, cnp_model, meta_history, cnp_history = trained
         log.info("evaluating the meta-policy and CNP trained in %s", cfg.reuse_training_from)
@@ -768,6 +780,7 @@ def _run_stages(
     record["stage_seconds"] = seconds
     record["provenance"] = {**origin, "chunk_sources": provenance.sources(meta_history, cnp_history)}
     record["device_memory"] = provenance.device_memory()
+    record["physics_backend"] = physics_backend(cfg.env)  # of the evaluation; meta-train's per chunk
     atomic_write_text(out / "results.md", report.markdown_table(record, spec))
     atomic_write_json(out / "results.json", record)
     log.info("done: %s", json.dumps(seconds))

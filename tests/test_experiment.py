@@ -87,6 +87,12 @@ def test_a_run_reports_its_table_folder_and_provenance(finished_run):
             for line in (finished_run / "logs" / f"{name}.jsonl").read_text().splitlines()
         ]
         assert all(row["git"] in origin["chunk_sources"] for row in chunks if "chunk" in row)
+    # Every chunk names the device it ran on; the point agent has one engine, so no physics backend.
+    record = json.loads((finished_run / "results.json").read_text())
+    rows = (finished_run / "logs" / "meta_train.jsonl").read_text().splitlines()
+    summaries = [row for row in map(json.loads, rows) if "chunk" in row]
+    assert summaries and all(row["device"] == jax.devices()[0].device_kind for row in summaries)
+    assert record["physics_backend"] is None and all(row["physics_backend"] is None for row in summaries)
 
 
 def test_quick_run_writes_the_results_contract(finished_run):
@@ -306,6 +312,10 @@ def test_other_quick_presets_run_on_the_cpu(tmp_path, experiment, args, settings
     assert {row["setting"] for row in record["rows"]} == settings
     assert all(np.isfinite(row["mean"]) for row in record["rows"])
     assert list((tmp_path / "run" / "figures").glob("*.png"))
+    if experiment == "walker":  # "auto" resolved on this CPU, recorded for the evaluation and each chunk
+        assert record["physics_backend"] == "mujoco"
+        rows = map(json.loads, (tmp_path / "run" / "logs" / "meta_train.jsonl").read_text().splitlines())
+        assert {row["physics_backend"] for row in rows if "chunk" in row} == {"mujoco"}
     if experiment == "walker":  # the imagination diagnostics read the finished run
         result = subprocess.run(
             [
