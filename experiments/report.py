@@ -2,7 +2,10 @@
 
 Reads ``RUN/config.json`` and ``RUN/results.json`` (no training, no evaluation) and writes every
 figure of the run's experiment that the record holds the data of into ``RUN/figures/``; figures of
-rollouts (the point trajectories) need the evaluation and are left as they are.
+rollouts (the point trajectories) need the evaluation and are left as they are. Then prints the
+run's paired differences, recomputed from the stored per-task results with this version's pairs
+(``mwcnp_jax.report.paired_rows``: the methods' comparisons and how much of the adaptation comes
+from data), so a run recorded before a pair was added shows it too.
 """
 
 from __future__ import annotations
@@ -27,8 +30,9 @@ def experiment_spec(env_name: str):
         raise ValueError(f"no experiment runs environment {env_name!r}") from None
 
 
-def redraw(run: Path) -> list[str]:
-    """Redraw ``run``'s figures from its ``results.json`` -> the names of the figures drawn."""
+def redraw(run: Path) -> tuple[list[str], list[str]]:
+    """Redraw ``run``'s figures from its ``results.json`` -> (the names of the figures drawn,
+    the lines of its paired differences)."""
     from mwcnp_jax import report
 
     config = read_json(run / "config.json", "run config")
@@ -37,7 +41,8 @@ def redraw(run: Path) -> list[str]:
         raise FileFormatError(f"{run} does not hold a finished run (config.json and results.json)")
     env_fields = dict(config["env"])
     env = make(env_fields.pop("name"), **env_fields)
-    return report.write_figures(env, experiment_spec(env.name), None, record, run / "figures")
+    drawn = report.write_figures(env, experiment_spec(env.name), None, record, run / "figures")
+    return drawn, [line for line in report.paired_lines(report.paired_rows(record)) if line]
 
 
 def main(argv: Sequence[str] | None = None) -> None:
@@ -48,10 +53,11 @@ def main(argv: Sequence[str] | None = None) -> None:
     args = parser.parse_args(argv)
     for run in args.runs:
         try:
-            drawn = redraw(run)
+            drawn, paired = redraw(run)
         except (FileFormatError, ValueError, TypeError) as err:
             fail(f"{run}: {err}")
         print(f"{run / 'figures'}: {', '.join(drawn)}")
+        print("\n".join(paired))
 
 
 if __name__ == "__main__":

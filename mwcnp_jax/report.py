@@ -87,10 +87,14 @@ def format_paired(name: str, paired: dict) -> str:
 
 
 PAIRED_METHODS = (("MWCNP", "NORML-1"), ("MWCNP", "ORACLE"))
+DATA_PAIRS = (("DATA", "PRE"), ("ORACLE", "OFFSET"))
+"""How much of the adaptation comes from data: the data step alone against no step, and the
+whole step on all the real rollouts against the offset alone (the data-free part of the step)."""
 
 
 def paired_rows(record: dict) -> list[dict]:
-    """The paired differences ``PAIRED_METHODS`` of every setting of a results record.
+    """The paired differences ``PAIRED_METHODS`` and ``DATA_PAIRS`` of every setting of a
+    results record (a pair whose methods the record lacks is left out).
 
     Besides the interval over target tasks (``ci95``), ``train_seed_ci95`` is the 95% interval
     over training seeds of each seed's mean difference (``None`` for one seed).
@@ -113,7 +117,7 @@ def paired_rows(record: dict) -> list[dict]:
             "train_seed_ci95": over_seeds(setting, a, b),
         }
         for setting in settings
-        for a, b in PAIRED_METHODS
+        for a, b in (*PAIRED_METHODS, *DATA_PAIRS)
         if (setting, a) in per_task and (setting, b) in per_task
     ]
 
@@ -196,6 +200,33 @@ def results_record(env, spec, evaluations: dict, cnp_history: list, meta_history
     return record
 
 
+def paired_lines(paired_rows: list[dict]) -> list[str]:
+    """``results.json``'s ``paired`` entries as text: per setting, the methods' comparisons and,
+    on a line of their own, how much of the adaptation comes from data (``DATA_PAIRS``); each
+    line is preceded by a blank one."""
+    lines = []
+    for setting in dict.fromkeys(p["setting"] for p in paired_rows):
+        for pairs, head in (
+            (PAIRED_METHODS, "Paired over the target tasks"),
+            (
+                DATA_PAIRS,
+                "From data (DATA - PRE: the data step alone; ORACLE - OFFSET: the real rollouts over the offset alone)",
+            ),
+        ):
+            texts = [
+                format_paired(f"{p['a']} - {p['b']}", p)
+                for p in paired_rows
+                if p["setting"] == setting and (p["a"], p["b"]) in pairs
+            ]
+            if texts:
+                lines += [
+                    "",
+                    f"{head} ({setting}; same real rollout and evaluation noise, "
+                    "95% Student-t interval over tasks): " + "; ".join(texts),
+                ]
+    return lines
+
+
 def markdown_table(record: dict, spec) -> str:
     metric = record["metric"].replace("_", " ")
     lines = [
@@ -226,17 +257,7 @@ def markdown_table(record: dict, spec) -> str:
             f"hallucinated {imagined.mean():.1f} (mean over target tasks; "
             f"per-task mean absolute gap {np.abs(real - imagined).mean():.1f})",
         ]
-    by_setting: dict[str, list[str]] = {}
-    for paired in record.get("paired", []):
-        by_setting.setdefault(paired["setting"], []).append(
-            format_paired(f"{paired['a']} - {paired['b']}", paired)
-        )
-    for setting, texts in by_setting.items():
-        lines += [
-            "",
-            f"Paired over the target tasks ({setting}; same real rollout and evaluation noise, "
-            f"95% Student-t interval over tasks): " + "; ".join(texts),
-        ]
+    lines += paired_lines(record.get("paired", []))
     diverged_rows = [r for r in record["rows"] if r.get("diverged_steps")]
     if diverged_rows:
         lines += [

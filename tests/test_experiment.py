@@ -149,7 +149,11 @@ def test_figures_are_redrawn_from_the_stored_results_alone(finished_run, tmp_pat
     for name in ("config.json", "results.json"):  # no dataset, checkpoints or figures
         (copy / name).write_bytes((finished_run / name).read_bytes())
     report_main([str(copy)])
-    assert "per_task, paired_differences" in capsys.readouterr().out
+    printed = capsys.readouterr().out
+    assert "per_task, paired_differences" in printed
+    methods = {row["method"] for row in json.loads((copy / "results.json").read_text())["rows"]}
+    assert "Paired over the target tasks (1-rollout; " in printed and "MWCNP - ORACLE" in printed
+    assert ("DATA - PRE" in printed) == ("DATA" in methods)
     for name in ("per_task_1-rollout.png", "paired_differences.png"):
         assert (copy / "figures" / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n", name
     assert not (copy / "figures/point_trajectories.png").exists()  # needs the rollouts

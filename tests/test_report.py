@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 from scipy import stats
 
-from mwcnp_jax.report import paired_difference, paired_rows
+from mwcnp_jax.report import paired_difference, paired_lines, paired_rows
 
 ROOT = Path(__file__).parents[1]
 
@@ -43,6 +43,27 @@ def test_paired_rows_pair_mwcnp_with_norml_and_oracle_per_setting():
     ]
     assert [p["mean"] for p in paired[:2]] == [2.0, -1.0] and paired[0]["ci95"] == [2.0, 2.0]
     assert paired[0]["train_seed_ci95"] is None  # no per-seed means recorded
+
+
+def test_paired_rows_add_how_much_of_the_adaptation_comes_from_data():
+    """DATA - PRE and ORACLE - OFFSET follow the methods' pairs, and read as their own line."""
+    values = {"MWCNP": 3.0, "NORML-1": 1.0, "ORACLE": 4.0, "PRE": 0.0, "OFFSET": 2.5, "DATA": 0.5}
+    rows = [{"setting": "1-rollout", "method": m, "per_task": [v, v + 1.0]} for m, v in values.items()]
+    paired = paired_rows({"metric": "post_update_return", "rows": rows})
+    assert [(p["a"], p["b"], p["mean"]) for p in paired] == [
+        ("MWCNP", "NORML-1", 2.0),
+        ("MWCNP", "ORACLE", -1.0),
+        ("DATA", "PRE", 0.5),
+        ("ORACLE", "OFFSET", 1.5),
+    ]
+    lines = [line for line in paired_lines(paired) if line]
+    assert len(lines) == 2 and lines[0].startswith("Paired over the target tasks (1-rollout")
+    assert (
+        lines[1].startswith("From data")
+        and "DATA - PRE +0.50" in lines[1]
+        and "ORACLE - OFFSET +1.50" in lines[1]
+    )
+    assert "MWCNP" not in lines[1]
 
 
 def test_paired_rows_give_the_interval_over_training_seeds():
