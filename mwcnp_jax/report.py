@@ -200,12 +200,12 @@ def results_record(env, spec, evaluations: dict, cnp_history: list, meta_history
     return record
 
 
-def paired_lines(paired_rows: list[dict]) -> list[str]:
+def paired_lines(paired: list[dict]) -> list[str]:
     """``results.json``'s ``paired`` entries as text: per setting, the methods' comparisons and,
     on a line of their own, how much of the adaptation comes from data (``DATA_PAIRS``); each
     line is preceded by a blank one."""
     lines = []
-    for setting in dict.fromkeys(p["setting"] for p in paired_rows):
+    for setting in dict.fromkeys(p["setting"] for p in paired):
         for pairs, head in (
             (PAIRED_METHODS, "Paired over the target tasks"),
             (
@@ -215,7 +215,7 @@ def paired_lines(paired_rows: list[dict]) -> list[str]:
         ):
             texts = [
                 format_paired(f"{p['a']} - {p['b']}", p)
-                for p in paired_rows
+                for p in paired
                 if p["setting"] == setting and (p["a"], p["b"]) in pairs
             ]
             if texts:
