@@ -16,6 +16,7 @@
 from __future__ import annotations
 
 import operator
+import types
 
 import jax
 import jax.numpy as jnp
@@ -34,6 +35,7 @@ from walker_helpers import (
 )
 
 from mwcnp_jax.envs.walker import WalkerEnv, load_mj_model
+from mwcnp_jax.envs.walker import env as walker_env
 from mwcnp_jax.envs.walker import native as walker_native
 from mwcnp_jax.envs.walker.mjx_engine import MjxEngine
 from mwcnp_jax.envs.walker.native import NativeEngine
@@ -97,6 +99,29 @@ def test_backend_resolution():
     if not mjx_warp.WARP_INSTALLED:
         with pytest.raises(ValueError, match="warp-lang"):
             WalkerEnv(backend="warp")
+
+
+@pytest.mark.parametrize(
+    "platform, device_kind, warp_installed, expected",
+    [
+        ("cpu", "cpu", True, "mujoco"),
+        ("gpu", "NVIDIA H100 80GB HBM3", True, "warp"),
+        ("gpu", "NVIDIA H200", False, "mjx"),
+        ("gpu", "AMD Instinct MI300X", True, "mjx"),  # Warp runs on NVIDIA GPUs only
+    ],
+)
+def test_auto_picks_the_fastest_engine_of_the_device(
+    monkeypatch, platform, device_kind, warp_installed, expected
+):
+    """``auto`` on a faked device: native MuJoCo on a CPU; on an NVIDIA GPU Warp where warp-lang
+    is installed, else MJX-JAX (benchmarks/RESULTS.md 5b, 5e, 5f)."""
+
+    device = types.SimpleNamespace(device_kind=device_kind)
+    monkeypatch.setattr(walker_env.jax, "default_backend", lambda: platform)
+    monkeypatch.setattr(walker_env.jax, "devices", lambda *_: [device])
+    monkeypatch.setattr(walker_env.mjx_warp, "WARP_INSTALLED", warp_installed)
+    assert walker_env.resolve_backend("auto") == expected
+    assert walker_env.resolve_backend("mjx") == "mjx"  # a named engine is kept as it is
 
 
 def test_matches_mj_step(tasks, native_fast):
