@@ -151,9 +151,8 @@ def test_figures_are_redrawn_from_the_stored_results_alone(finished_run, tmp_pat
     report_main([str(copy)])
     printed = capsys.readouterr().out
     assert "per_task, paired_differences" in printed
-    methods = {row["method"] for row in json.loads((copy / "results.json").read_text())["rows"]}
     assert "Paired over the target tasks (1-rollout; " in printed and "MWCNP - ORACLE" in printed
-    assert ("DATA - PRE" in printed) == ("DATA" in methods)
+    assert "From data (" in printed and "DATA - PRE" in printed and "ORACLE - OFFSET" in printed
     for name in ("per_task_1-rollout.png", "paired_differences.png"):
         assert (copy / "figures" / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n", name
     assert not (copy / "figures/point_trajectories.png").exists()  # needs the rollouts
@@ -316,11 +315,12 @@ def test_other_quick_presets_run_on_the_cpu(tmp_path, experiment, args, settings
     assert {row["setting"] for row in record["rows"]} == settings
     assert all(np.isfinite(row["mean"]) for row in record["rows"])
     assert list((tmp_path / "run" / "figures").glob("*.png"))
-    if experiment == "walker":  # "auto" resolved on this CPU, recorded for the evaluation and each chunk
+    if experiment == "walker":
+        # "auto" resolved on this CPU, recorded for the evaluation and each chunk
         assert record["physics_backend"] == "mujoco"
         rows = map(json.loads, (tmp_path / "run" / "logs" / "meta_train.jsonl").read_text().splitlines())
         assert {row["physics_backend"] for row in rows if "chunk" in row} == {"mujoco"}
-    if experiment == "walker":  # the imagination diagnostics read the finished run
+        # the imagination diagnostics read the finished run
         result = subprocess.run(
             [
                 sys.executable,

@@ -28,6 +28,7 @@ from walker_helpers import (
     CONVERGED_SOLVER,
     CONVERGED_TOL,
     HORIZON,
+    TINY_NORML,
     sampled_and_corner_tasks,
     scaled_model,
     scan_rollout,
@@ -39,7 +40,7 @@ from mwcnp_jax.envs.walker import env as walker_env
 from mwcnp_jax.envs.walker import native as walker_native
 from mwcnp_jax.envs.walker.mjx_engine import MjxEngine
 from mwcnp_jax.envs.walker.native import NativeEngine
-from mwcnp_jax.norml import MetaTrainer, NormlConfig
+from mwcnp_jax.norml import MetaTrainer
 from mwcnp_jax.rollout import real_rollout
 
 FAST_STEP_TOL = {"qpos": 0.05, "qvel": 5.0}  # worst of 160 steps; measured 1.0e-2 and 0.77
@@ -83,13 +84,10 @@ def native_fast(tasks):
 
 def test_backend_resolution():
     assert WalkerEnv().backend == "auto"
-    # auto: native MuJoCo on a CPU; on an NVIDIA GPU Warp where warp-lang is installed, else MJX.
-    nvidia = "nvidia" in jax.devices()[0].device_kind.lower()
+    # auto is resolved at construction, by the rule tested on faked devices below.
+    assert WalkerEnv().resolved_backend == walker_env.resolve_backend("auto")
     if jax.default_backend() == "cpu":
-        expected = "mujoco"
-    else:
-        expected = "warp" if nvidia and mjx_warp.WARP_INSTALLED else "mjx"
-    assert WalkerEnv().resolved_backend == expected
+        assert WalkerEnv().resolved_backend == "mujoco"
     assert MJX.resolved_backend == "mjx" and NATIVE.resolved_backend == "mujoco"
     # The engine is picked once, at construction; equality and hashing ignore it.
     assert isinstance(MJX.engine, MjxEngine) and isinstance(NATIVE.engine, NativeEngine)
@@ -200,16 +198,7 @@ def test_pipeline_nested_vmap_is_one_call_per_step(tasks):
 
 def test_meta_trainer_step_runs_on_native():
     env = WalkerEnv(backend="mujoco", horizon=10)
-    cfg = NormlConfig(
-        gamma=0.99,
-        inner_lr=1e-3,
-        tasks_per_iteration=2,
-        rollouts_per_task=2,
-        policy_hidden=(8,),
-        advantage_hidden=(8,),
-        log_std_init=-1.0,
-    )
-    trainer = MetaTrainer(env, cfg)
+    trainer = MetaTrainer(env, TINY_NORML)
     state, metrics, log = jax.jit(trainer.step)(trainer.init(jax.random.PRNGKey(0)), jax.random.PRNGKey(1))
     assert int(state.iteration) == 1 and not bool(metrics["update_skipped"])
     assert np.isfinite(float(metrics["outer_loss"])) and np.isfinite(float(metrics["pre_update_return"]))

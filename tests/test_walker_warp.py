@@ -13,10 +13,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from walker_helpers import CONVERGED_SOLVER, CONVERGED_TOL, sampled_and_corner_tasks, scan_rollout
+from walker_helpers import CONVERGED_SOLVER, CONVERGED_TOL, TINY_NORML, sampled_and_corner_tasks, scan_rollout
 
 from mwcnp_jax.envs.walker import WalkerEnv
-from mwcnp_jax.norml import MetaTrainer, NormlConfig
+from mwcnp_jax.norml import MetaTrainer
 
 warp_installed = pytest.importorskip("mujoco.mjx.warp").WARP_INSTALLED
 pytestmark = pytest.mark.skipif(not warp_installed, reason="warp-lang is not installed")
@@ -57,19 +57,10 @@ def test_meta_trainer_step_on_warp_matches_mjx():
     """The whole NoRML meta-iteration (2 seeds vmapped, both phases, the second-order outer
     gradient) runs on Warp and, with the converged solver on both engines, gives MJX-JAX's
     pre- and post-update returns from the same keys."""
-    cfg = NormlConfig(
-        gamma=0.99,
-        inner_lr=1e-3,
-        tasks_per_iteration=2,
-        rollouts_per_task=2,
-        policy_hidden=(8,),
-        advantage_hidden=(8,),
-        log_std_init=-1.0,
-    )
     keys = jax.random.split(jax.random.PRNGKey(0), 2)
     returns = {}
     for backend in ("mjx", "warp"):
-        trainer = MetaTrainer(WalkerEnv(**CONVERGED_SOLVER, backend=backend, horizon=10), cfg)
+        trainer = MetaTrainer(WalkerEnv(**CONVERGED_SOLVER, backend=backend, horizon=10), TINY_NORML)
         step = jax.jit(jax.vmap(lambda s, k, t=trainer: t.step(s, k)[:2]))
         state, metrics = step(jax.vmap(trainer.init)(keys), keys)
         assert (np.asarray(state.iteration) == 1).all() and not np.asarray(metrics["update_skipped"]).any()

@@ -6,6 +6,7 @@ import mujoco
 import numpy as np
 
 from mwcnp_jax.envs.walker import WalkerParams, load_mj_model
+from mwcnp_jax.norml import NormlConfig
 
 HORIZON = 20
 N_SAMPLED = 4
@@ -15,6 +16,15 @@ CONVERGED_TOL = {
     "qpos": 5e-4,
     "qvel": 1e-2,
 }  # MJX vs MuJoCo, converged solver: measured max 1.3e-5 and 2.1e-4
+TINY_NORML = NormlConfig(
+    gamma=0.99,
+    inner_lr=1e-3,
+    tasks_per_iteration=2,
+    rollouts_per_task=2,
+    policy_hidden=(8,),
+    advantage_hidden=(8,),
+    log_std_init=-1.0,
+)  # a NoRML meta-iteration small enough to compile and run on any engine in a test
 
 
 def concat(*trees):
