@@ -598,6 +598,9 @@ def task_batches(n_tasks: int, per_batch: int, multiple: int = 1) -> tuple[int, 
 EVALUATION_ONLY_FIELDS = ("eval", "reuse_training_from")
 # change what is logged or checked, not what is trained
 LOGGING_ONLY_FIELDS = ("diagnostics_every", "max_diverged_fraction")
+# choose the engine that steps the same physics, not the model: an evaluation-only run may test
+# the trained models on another engine (the record names the evaluation's, each chunk the training's)
+ENGINE_FIELDS = ("env.backend", "env.warp_max_worlds")
 
 
 def _training_fields(record: dict) -> dict:
@@ -638,9 +641,15 @@ def _finished_checkpoint(path: Path, template, n_chunks: int, stage: str):
     return state, meta
 
 
+def training_differences(saved: dict, wanted: dict) -> list[str]:
+    """The fields of two flattened training records (:func:`_training_fields`) that differ in
+    what is trained, sorted: every one of ``wanted``'s but the physics engine (``ENGINE_FIELDS``)."""
+    return sorted(k for k in wanted if saved.get(k) != wanted[k] and k not in ENGINE_FIELDS)
+
+
 def load_trained(src: Path, cfg: ExperimentConfig, seeds: tuple[int, ...]):
     """The meta-policy and CNP of the finished run in ``src``, whose config must be ``cfg``'s but
-    for the evaluation- and logging-only fields
+    for the evaluation- and logging-only fields and the physics engine
     -> ``(meta params [seeds], CNP models [seeds], meta-training history, CNP history)``."""
     if Path(cfg.out).resolve() == src.resolve():
         raise RunFolderError("--reuse-training-from must name another folder than --out")
@@ -649,11 +658,11 @@ def load_trained(src: Path, cfg: ExperimentConfig, seeds: tuple[int, ...]):
     # a field the saved run did not record yet ran with that field's default; keys only the saved
     # record has are facts older versions wrote as settings (env.obs_dim)
     saved.update({k: _field_default(cfg, k) for k in wanted.keys() - saved.keys()})
-    differing = sorted(k for k in wanted if saved.get(k) != wanted[k])
+    differing = training_differences(saved, wanted)
     if differing:
         raise RunFolderError(
             f"run {src} was trained with another config ({', '.join(differing)} "
-            "differ); only eval.* may change"
+            "differ); only eval.* and the physics engine may change"
         )
     return load_finished_checkpoints(src, cfg.env, cfg.norml, cfg.cnp, seeds, stage_chunks(cfg))
 

@@ -360,6 +360,16 @@ def test_other_quick_presets_run_on_the_cpu(tmp_path, experiment, args, settings
         assert result.returncode == 1 and "env.horizon" in result.stderr  # only eval.* may change
 
 
+def test_evaluation_only_run_may_change_the_physics_engine_and_nothing_trained():
+    from mwcnp_jax.pipeline import training_differences
+
+    saved = {"env.backend": "warp", "env.warp_max_worlds": 16384, "env.horizon": 1000, "seed": 0}
+    on_native = {**saved, "env.backend": "mujoco", "env.warp_max_worlds": 0}
+    assert training_differences(saved, on_native) == []
+    retrained = {**on_native, "env.horizon": 200, "seed": 1}
+    assert training_differences(saved, retrained) == ["env.horizon", "seed"]
+
+
 def test_evaluation_only_run_accepts_a_run_recorded_before_a_field_existed(finished_run, tmp_path):
     """A training field missing from the saved config counts as its default (what that run used)."""
     import dataclasses
