@@ -164,13 +164,17 @@ def _reuse_run_folder(out: Path, cfg: ExperimentConfig, overwrite: bool) -> bool
     if overwrite:
         clear_run(out)
     resuming = config_path.exists()
+    settings_changed = False
     if resuming:
         saved = read_config_record(config_path, cfg)
-        if saved != config_record(cfg):
+        if _training_fields(saved) != _training_fields(config_record(cfg)):
             raise RunFolderError(
                 f"output folder {out} holds a partial run with another config; use another "
                 "--out or pass --overwrite"
             )
+        # a partial run has evaluated nothing yet: it may resume with other evaluation or logging
+        # settings (a smaller eval.tasks_per_batch where the evaluation ran out of memory)
+        settings_changed = saved != config_record(cfg)
     try:
         (out / "logs").mkdir(parents=True, exist_ok=True)
         probe = out / ".write_probe"
@@ -178,7 +182,7 @@ def _reuse_run_folder(out: Path, cfg: ExperimentConfig, overwrite: bool) -> bool
         probe.unlink()
     except OSError as err:
         raise RunFolderError(f"output folder {out} is not writable ({err.strerror})") from None
-    if not resuming:
+    if not resuming or settings_changed:
         atomic_write_json(config_path, config_record(cfg))
     return resuming
 

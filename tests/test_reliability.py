@@ -103,6 +103,21 @@ def test_partial_run_with_other_config_is_refused(capsys, tmp_path):
     assert json.loads((out / "config.json").read_text())["seed"] == 99
 
 
+def test_partial_run_resumes_with_other_evaluation_settings(tmp_path):
+    """Nothing is evaluated before the last stage, so eval.* may change on resume (a smaller
+    batch where the evaluation ran out of memory); config.json then records the new settings."""
+    from mwcnp_jax.pipeline import prepare_run_folder
+
+    out = mark_run_folder(tmp_path)
+    cfg = _quick_config(out)
+    saved = config_record(cfg)
+    saved["eval"]["tasks_per_batch"] = cfg.eval.tasks_per_batch + 7
+    (out / "config.json").write_text(json.dumps(saved))
+    lock, resuming = prepare_run_folder(out, cfg, overwrite=False)
+    lock.release()
+    assert resuming and json.loads((out / "config.json").read_text()) == config_record(cfg)
+
+
 def test_corrupted_checkpoint_on_resume_is_named(capsys, tmp_path):
     out = mark_run_folder(tmp_path)
     (out / "checkpoints").mkdir()
