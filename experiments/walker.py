@@ -69,7 +69,8 @@ H200 = ExperimentConfig(
 # The paper's scale: 1000-step episodes. The dataset keeps one rollout per phase of every 100th
 # iteration in float16 (2 x 40 task batches of 2 x 1000 steps per seed: 12.5 MiB, 37.6 MiB for
 # 3 seeds), so what a resumed run carries between chunks stays small. The evaluation takes 10
-# target tasks per call: 25 ran out of GPU memory on an H100 after meta-training (3 seeds).
+# target tasks per call, so that it fits one H100 after 3-seed meta-training (benchmarks/RESULTS.md,
+# time to result).
 PAPER = dataclasses.replace(
     H200,
     out=Path("runs/walker"),

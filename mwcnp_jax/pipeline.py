@@ -164,17 +164,18 @@ def _reuse_run_folder(out: Path, cfg: ExperimentConfig, overwrite: bool) -> bool
     if overwrite:
         clear_run(out)
     resuming = config_path.exists()
+    record = config_record(cfg)
     settings_changed = False
     if resuming:
         saved = read_config_record(config_path, cfg)
-        if _training_fields(saved) != _training_fields(config_record(cfg)):
+        if _training_fields(saved) != _training_fields(record):
             raise RunFolderError(
                 f"output folder {out} holds a partial run with another config; use another "
                 "--out or pass --overwrite"
             )
         # a partial run has evaluated nothing yet: it may resume with other evaluation or logging
         # settings (a smaller eval.tasks_per_batch where the evaluation ran out of memory)
-        settings_changed = saved != config_record(cfg)
+        settings_changed = saved != record
     try:
         (out / "logs").mkdir(parents=True, exist_ok=True)
         probe = out / ".write_probe"
@@ -183,7 +184,7 @@ def _reuse_run_folder(out: Path, cfg: ExperimentConfig, overwrite: bool) -> bool
     except OSError as err:
         raise RunFolderError(f"output folder {out} is not writable ({err.strerror})") from None
     if not resuming or settings_changed:
-        atomic_write_json(config_path, config_record(cfg))
+        atomic_write_json(config_path, record)
     return resuming
 
 
