@@ -77,7 +77,7 @@ def analyse(cfg) -> dict:
     per_task = {row["method"]: np.asarray(row["per_task"]) for row in record["rows"]}
     paired = {
         f"{a} - {b}": report.paired_difference(per_task[a], per_task[b], cfg.spec.metric)
-        for a, b in (("DATA", "PRE"), ("ORACLE", "OFFSET"), ("NORML-1", "OFFSET"), ("MWCNP", "NORML-1"))
+        for a, b in (*report.DATA_PAIRS, ("NORML-1", "OFFSET"), ("MWCNP", "NORML-1"))
     }
     diagnostics = last_diagnostics(out)
     return {
