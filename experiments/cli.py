@@ -150,14 +150,28 @@ def close_progress_bars() -> None:
     sys.stderr.flush()
 
 
-def run_main(cfg, run: Callable[[], object]) -> None:
-    """Run an experiment under ``cfg.prng_impl``, turning expected failures into one-line errors."""
+@contextlib.contextmanager
+def default_prng(impl: str):
+    """JAX's default PRNG is ``impl`` inside the block, and what it was before after it.
+
+    A run's task set is drawn from ``PRNGKey(task_seed)`` under the run's ``prng_impl``, so every
+    tool that rebuilds a run's tasks (its evaluation, its figures, its videos) does so in here.
+    """
     import jax
 
     previous_impl = jax.config.jax_default_prng_impl
-    jax.config.update("jax_default_prng_impl", cfg.prng_impl)
+    jax.config.update("jax_default_prng_impl", impl)
     try:
-        run()
+        yield
+    finally:
+        jax.config.update("jax_default_prng_impl", previous_impl)
+
+
+def run_main(cfg, run: Callable[[], object]) -> None:
+    """Run an experiment under ``cfg.prng_impl``, turning expected failures into one-line errors."""
+    try:
+        with default_prng(cfg.prng_impl):
+            run()
     except (
         RunFolderError,
         FileFormatError,
@@ -171,8 +185,6 @@ def run_main(cfg, run: Callable[[], object]) -> None:
         fail(f"{err.strerror or err}: {getattr(err, 'filename', '') or ''}".rstrip(": "))
     except KeyboardInterrupt:
         fail("interrupted; run the same command again to resume", status=130)
-    finally:
-        jax.config.update("jax_default_prng_impl", previous_impl)
 
 
 def experiment_main(

@@ -15,7 +15,7 @@ import sys
 from collections.abc import Sequence
 from pathlib import Path
 
-from experiments.cli import fail
+from experiments.cli import default_prng, fail
 from mwcnp_jax.envs import make
 from mwcnp_jax.io import FileFormatError, read_json
 
@@ -37,11 +37,13 @@ def redraw(run: Path) -> tuple[list[str], list[str]]:
 
     config = read_json(run / "config.json", "run config")
     record = read_json(run / "results.json", "results")
-    if not {"env", "metric", "rows", "target_task_ids"} <= record.keys() or "env" not in config:
+    finished = {"env", "metric", "rows", "target_task_ids"} <= record.keys()
+    if not finished or not {"env", "prng_impl"} <= config.keys():
         raise FileFormatError(f"{run} does not hold a finished run (config.json and results.json)")
     env_fields = dict(config["env"])
     env = make(env_fields.pop("name"), **env_fields)
-    drawn = report.write_figures(env, experiment_spec(env.name), None, record, run / "figures")
+    with default_prng(config["prng_impl"]):  # the task parameters the figures are drawn against
+        drawn = report.write_figures(env, experiment_spec(env.name), None, record, run / "figures")
     return drawn, [line for line in report.paired_lines(report.paired_rows(record)) if line]
 
 

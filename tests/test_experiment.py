@@ -154,7 +154,8 @@ def test_figures_are_redrawn_from_the_stored_results_alone(finished_run, tmp_pat
     assert "Paired over the target tasks (1-rollout; " in printed and "MWCNP - ORACLE" in printed
     assert "From data (" in printed and "DATA - PRE" in printed and "ORACLE - OFFSET" in printed
     for name in ("per_task_1-rollout.png", "paired_differences.png"):
-        assert (copy / "figures" / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n", name
+        # the same figure as the run drew: the same task parameters (drawn under the run's PRNG)
+        assert (copy / "figures" / name).read_bytes() == (finished_run / "figures" / name).read_bytes()
     assert not (copy / "figures/point_trajectories.png").exists()  # needs the rollouts
 
     with pytest.raises(SystemExit) as exit_:
@@ -162,6 +163,37 @@ def test_figures_are_redrawn_from_the_stored_results_alone(finished_run, tmp_pat
     assert exit_.value.code == 1
     error = capsys.readouterr().err.strip().splitlines()
     assert len(error) == 1 and error[0].startswith("error: ") and "config.json" in error[0]
+
+
+def test_figures_are_redrawn_against_the_tasks_the_run_drew(tmp_path, monkeypatch):
+    """A Walker's task set is drawn from ``PRNGKey(task_seed)``, so it depends on the run's PRNG
+    (``rbg`` here, not the process's ``threefry``): the redraw rebuilds the tasks under it."""
+    from experiments.cli import default_prng
+    from experiments.report import redraw
+    from mwcnp_jax import report
+    from mwcnp_jax.envs import make
+
+    env = make("walker", num_target_tasks=3)
+    ids = list(env.target_task_ids)
+    run = tmp_path / "run"
+    run.mkdir()
+    (run / "config.json").write_text(
+        json.dumps({"env": {"name": "walker", "num_target_tasks": 3}, "prng_impl": "rbg"})
+    )
+    record = {"env": "walker", "metric": "post_update_return", "rows": [], "target_task_ids": ids}
+    (run / "results.json").write_text(json.dumps(record))
+    drawn_against = []
+
+    def spy(env, spec, evaluations, record, folder):
+        drawn_against.append(report.task_parameters(env, record)[0])
+        return []
+
+    monkeypatch.setattr(report, "write_figures", spy)
+    redraw(run)
+    with default_prng("rbg"):
+        run_tasks = report.task_parameters(env, record)[0]
+    assert not np.allclose(run_tasks, report.task_parameters(env, record)[0])  # the PRNG matters
+    np.testing.assert_array_equal(drawn_against[0], run_tasks)
 
 
 def test_finished_run_is_refused_without_overwrite(finished_run):
