@@ -148,7 +148,11 @@ class WalkerEnv(Environment):
         return tuple(range(self.num_train_tasks, self.n_tasks))
 
     def task_params(self, task_ids: jax.Array) -> WalkerParams:
-        """Multipliers for ``task_ids [n]`` -> ``WalkerParams`` with leaves ``[n, ...]``."""
+        """Multipliers for ``task_ids [n]`` -> ``WalkerParams`` with leaves ``[n, ...]``.
+
+        Drawn from ``PRNGKey(task_seed)`` under JAX's default PRNG, so a run's tasks are these
+        under its ``prng_impl`` (the experiments' default ``rbg``; ``experiments.cli.default_prng``).
+        """
         base_key = jax.random.PRNGKey(self.task_seed)
         return jax.vmap(
             lambda i: walker_model.sample_params(jax.random.fold_in(base_key, i), self.log_scale_limit)
