@@ -8,6 +8,8 @@
     checkpoints/           meta.ckpt, cnp.ckpt (latest of each stage, with its progress)
                            (dataset and checkpoints are not written by an evaluation-only run,
                            ``reuse_training_from``)
+    evaluation/            the evaluation's finished task batches, one checkpoint each (removed
+                           when results.json is written)
     results.json           the results contract;  results.md  the table beside the paper
     figures/*.png          the figures
 
@@ -20,6 +22,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import logging
+import shutil
 import time
 from pathlib import Path
 from typing import Any
@@ -27,6 +30,7 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 import numpy as np
+from flax import serialization
 from tqdm.auto import tqdm
 
 from mwcnp_jax import provenance, report
@@ -36,7 +40,7 @@ from mwcnp_jax.cnp import CNP, CNPConfig, CNPTrainer, Normalizer, fit_normalizer
 from mwcnp_jax.config import ExperimentConfig, ExperimentSpec, Setting, Stage
 from mwcnp_jax.data import DatasetWriter, check_meta, load_dataset
 from mwcnp_jax.envs.base import Environment
-from mwcnp_jax.io import FileFormatError, atomic_write_json, atomic_write_text, read_json
+from mwcnp_jax.io import FileFormatError, atomic_write_json, atomic_write_text, read_json, sha256_bytes
 from mwcnp_jax.memory import check_memory
 from mwcnp_jax.norml import MetaTrainer, NormlConfig
 from mwcnp_jax.progress import RunProgress
@@ -173,8 +177,9 @@ def _reuse_run_folder(out: Path, cfg: ExperimentConfig, overwrite: bool) -> bool
                 f"output folder {out} holds a partial run with another config; use another "
                 "--out or pass --overwrite"
             )
-        # a partial run has evaluated nothing yet: it may resume with other evaluation or logging
-        # settings (a smaller eval.tasks_per_batch where the evaluation ran out of memory)
+        # a partial run may resume with other evaluation or logging settings (a smaller
+        # eval.tasks_per_batch where the evaluation ran out of memory); evaluation batches it
+        # stored under other settings are computed again (evaluate_stage's batch identity)
         settings_changed = saved != record
     try:
         (out / "logs").mkdir(parents=True, exist_ok=True)
@@ -555,10 +560,21 @@ def evaluate_stage(
     settings: tuple[Setting, ...],
     seeds: tuple[int, ...],
     mesh=None,
+    keep_rollouts: bool = True,
+    store: Path | None = None,
+    identity: dict | None = None,
 ) -> dict[str, TaskEvaluation]:
-    """Adapt and evaluate on the target tasks for every setting and seed.
+    """Adapt and evaluate on the target tasks for every setting and seed, in batches of
+    ``eval_cfg.tasks_per_batch`` target tasks.
 
-    -> ``{setting: TaskEvaluation}`` with leaves ``[seeds, tasks, eval_seeds, ...]``.
+    -> ``{setting: TaskEvaluation}`` with leaves ``[seeds, tasks, eval_seeds, ...]``; without
+    ``keep_rollouts`` its rollouts (``real``, ``imagined``, ``evaluated``) are ``None``, and only
+    the returns, episode lengths and physics counts leave the device.
+
+    With ``store`` (a folder) every finished batch is saved there as a checkpoint whose metadata
+    names what computed it (:func:`batch_identity`: ``identity``, e.g. the run's config, the
+    batch and a digest of the trained models). Run again, the stage loads each batch whose saved
+    metadata match and computes the others, so an interrupted evaluation loses one batch at most.
     """
     cnp = CNP(env.obs_dim, env.act_dim, cnp_cfg)
     target_ids = np.asarray(env.target_task_ids)
@@ -572,9 +588,11 @@ def evaluate_stage(
         # One compile for every setting and batch: the batches have one size (the last padded).
         targets = env.task_params(task_ids)
         one_seed = lambda m, c, k: evaluator.evaluate_tasks(m, c, targets, k, n_context, first_task)
-        return seed_map(one_seed, len(seeds))(meta_params, cnp_model, keys)
+        result = seed_map(one_seed, len(seeds))(meta_params, cnp_model, keys)
+        return result if keep_rollouts else result._replace(real=None, imagined=None, evaluated=None)
 
-    results = {}
+    models = models_digest(meta_params, cnp_model) if store is not None else None
+    results, n_loaded = {}, 0
     with tqdm(total=len(settings) * len(batches), desc="evaluate", unit="batch", dynamic_ncols=True) as bar:
         for setting in settings:
             n = env.horizon if setting.n_context_transitions is None else setting.n_context_transitions
@@ -582,11 +600,73 @@ def evaluate_stage(
             for batch in batches:
                 bar.set_postfix_str(f"{setting.name}, tasks {batch[0]}-{batch[-1]}")
                 padded = np.resize(target_ids[batch], size)  # repeats, dropped below
-                part = to_host(evaluate(meta_params, cnp_model, keys, n, jnp.asarray(padded), int(batch[0])))
-                parts.append(jax.tree_util.tree_map(lambda x, k=batch.size: x[:, :k], part))
+                args = (meta_params, cnp_model, keys, n, jnp.asarray(padded), int(batch[0]))
+                path = None if store is None else store / f"{setting.name}_tasks_{batch[0]}-{batch[-1]}.ckpt"
+                meta = batch_identity(identity, setting.name, target_ids[batch], size, models)
+                part, loaded = _evaluated_batch(evaluate, args, batch.size, path, meta)
+                parts.append(part)
+                n_loaded += loaded
                 bar.update()
             results[setting.name] = jax.tree_util.tree_map(lambda *xs: np.concatenate(xs, axis=1), *parts)
+    if n_loaded:
+        log.info("evaluation: %d of %d batches loaded from %s", n_loaded, len(settings) * len(batches), store)
     return results
+
+
+def _evaluation_identity(cfg: ExperimentConfig) -> dict:
+    """What, beside the trained models and the batch, decides an evaluation batch's result: the
+    run's config record but for its logging-only fields."""
+    return {k: v for k, v in config_record(cfg).items() if k not in LOGGING_ONLY_FIELDS}
+
+
+def models_digest(meta_params, cnp_model) -> str:
+    """SHA-256 of the trained models' bytes: which models an evaluation batch was computed with."""
+    return sha256_bytes(serialization.to_bytes(to_host((meta_params, cnp_model))))
+
+
+def batch_identity(
+    identity: dict | None, setting: str, task_ids: np.ndarray, size: int, models: str | None
+) -> dict:
+    """The metadata a stored evaluation batch must carry to be reused: ``identity`` (what else
+    decides the result: the config), the setting, the batch's target task ids, the compiled batch
+    size (it changes ``rbg`` draws) and the models' digest."""
+    return {
+        "identity": identity,
+        "setting": setting,
+        "task_ids": task_ids.tolist(),
+        "size": size,
+        "models": models,
+    }
+
+
+def _evaluated_batch(evaluate, args: tuple, n_kept: int, path: Path | None, meta: dict):
+    """``evaluate(*args)`` on the host, cut to its first ``n_kept`` tasks (the rest pad the
+    batch); with ``path``, loaded from there where it was saved with ``meta``, else computed and
+    saved there -> ``(part, whether it was loaded)``."""
+    shapes = lambda: jax.eval_shape(evaluate, *args)
+    part = None if path is None else _stored_batch(path, meta, n_kept, shapes)
+    if part is not None:
+        return part, True
+    part = jax.tree_util.tree_map(lambda x: x[:, :n_kept], to_host(evaluate(*args)))
+    if path is not None:
+        save_checkpoint(path, part, meta)
+    return part, False
+
+
+def _stored_batch(path: Path, meta: dict, n_kept: int, shapes):
+    """The evaluation batch saved in ``path`` if its metadata are ``meta``, else None (missing,
+    unreadable or computed otherwise: the caller computes it again). ``shapes()``: the padded
+    batch's output shapes (``jax.eval_shape``), traced only where a matching file exists."""
+    try:
+        if not path.exists() or read_checkpoint_meta(path) != meta:
+            return None
+        template = jax.tree_util.tree_map(
+            lambda s: np.zeros((s.shape[0], n_kept, *s.shape[2:]), s.dtype), shapes()
+        )
+        return load_checkpoint(path, template)[0]
+    except FileFormatError as err:
+        log.warning("evaluation batch %s is computed again: %s", path.name, err)
+        return None
 
 
 def task_batches(n_tasks: int, per_batch: int, multiple: int = 1) -> tuple[int, list[np.ndarray]]:
@@ -782,8 +862,20 @@ def _run_stages(
         cnp_model, cnp_history = cnp_stage(cfg.env, cfg.norml, cfg.cnp, out, seeds, mesh, progress)
         seconds["cnp_train"] = time.perf_counter() - start
     start = time.perf_counter()
+    store = out / "evaluation"
     evaluations = evaluate_stage(
-        cfg.env, cfg.norml, cfg.cnp, cfg.eval, meta_params, cnp_model, spec.settings, seeds, mesh
+        cfg.env,
+        cfg.norml,
+        cfg.cnp,
+        cfg.eval,
+        meta_params,
+        cnp_model,
+        spec.settings,
+        seeds,
+        mesh,
+        keep_rollouts=bool(report.NEEDS_ROLLOUTS & set(spec.figures)),
+        store=store,
+        identity=_evaluation_identity(cfg),
     )
     seconds["evaluate"] = time.perf_counter() - start
     start = time.perf_counter()
@@ -797,6 +889,7 @@ def _run_stages(
     record["physics_backend"] = physics_backend(cfg.env)  # of the evaluation; meta-train's per chunk
     atomic_write_text(out / "results.md", report.markdown_table(record, spec))
     atomic_write_json(out / "results.json", record)
+    shutil.rmtree(store, ignore_errors=True)  # the finished evaluation's batches are in the record
     log.info("done: %s", json.dumps(seconds))
     check_physics(record["physics"], cfg.max_diverged_fraction, out)
     return record

@@ -21,7 +21,16 @@ from mwcnp_jax.io import atomic_write_json, read_json
 MARKER = ".mwcnp-run"
 LOCK = ".mwcnp-run.lock"
 MARKER_RECORD = {"format": "mwcnp-run", "version": 1}
-RUN_ENTRIES = ("config.json", "results.json", "results.md", "logs", "dataset", "checkpoints", "figures")
+RUN_ENTRIES = (
+    "config.json",
+    "results.json",
+    "results.md",
+    "logs",
+    "dataset",
+    "checkpoints",
+    "evaluation",
+    "figures",
+)
 
 
 class RunFolderError(ValueError):

@@ -14,6 +14,7 @@ from flax import struct
 
 from mwcnp_jax import report
 from mwcnp_jax.adapt import METHODS, EvalConfig, Evaluator, _pad_rollouts
+from mwcnp_jax.checkpoint import read_checkpoint_meta, save_checkpoint
 from mwcnp_jax.cnp import CNP, CNPConfig, Normalizer
 from mwcnp_jax.config import ExperimentSpec, Setting
 from mwcnp_jax.envs.base import Environment, StepResult
@@ -174,15 +175,21 @@ SETTINGS = (Setting("whole"), Setting("two", 2))
 SPEC = ExperimentSpec(metric="post_update_return", settings=SETTINGS, paper={}, figures=())
 
 
-@functools.cache
-def staged_evaluation(per_batch: int):
-    """``evaluate_stage`` of one training seed on :class:`DivergingLineEnv`, computed once."""
+def evaluate_line(per_batch: int, **kwargs):
+    """``evaluate_stage`` of one training seed on :class:`DivergingLineEnv` (``kwargs``: its
+    ``keep_rollouts``, ``store`` and ``identity``)."""
     cfg, params, model, _, _ = setup()
     stack = lambda tree: jax.tree_util.tree_map(lambda x: x[None], tree)
     eval_cfg = dataclasses.replace(EVAL, tasks_per_batch=per_batch)
     return evaluate_stage(
-        DivergingLineEnv(), cfg, CNP_CFG, eval_cfg, stack(params), stack(model), SETTINGS, (0,)
+        DivergingLineEnv(), cfg, CNP_CFG, eval_cfg, stack(params), stack(model), SETTINGS, (0,), **kwargs
     )
+
+
+@functools.cache
+def staged_evaluation(per_batch: int):
+    """:func:`evaluate_line` without a store, computed once."""
+    return evaluate_line(per_batch)
 
 
 def test_task_batches_cover_every_target_once():
@@ -200,6 +207,44 @@ def test_evaluation_in_batches_of_target_tasks_matches_one_call():
     for setting in SETTINGS:
         assert np.shape(whole[setting.name].returns["PRE"]) == (1, 3, EVAL.n_seeds)
     assert_trees_close(batched, whole)
+
+
+def test_an_evaluation_resumes_from_the_batches_it_stored(tmp_path):
+    """Batches saved with matching metadata are loaded; others (another identity, an unreadable
+    file) are computed again; without a store or rollouts the returns are the same."""
+    whole = staged_evaluation(2)
+    stored = evaluate_line(2, store=tmp_path, identity={"run": 1})
+    assert_trees_close(stored, whole)  # storing changes nothing
+    names = sorted(path.name for path in tmp_path.iterdir())
+    assert names == [f"{s}_tasks_{t}.ckpt" for s in ("two", "whole") for t in ("0-1", "2-2")]
+
+    def mark(name, first, last, meta_change=None):  # a batch whose returns tell it was loaded
+        part = jax.tree_util.tree_map(lambda x: x[:, first : last + 1], whole[name])
+        marked = part._replace(returns={m: v + 1000.0 for m, v in part.returns.items()})
+        path = tmp_path / f"{name}_tasks_{first}-{last}.ckpt"
+        save_checkpoint(path, marked, {**read_checkpoint_meta(path), **(meta_change or {})})
+
+    mark("whole", 2, 2)
+    mark("whole", 0, 1, {"identity": {"run": 2}})  # computed by another run
+    (tmp_path / "two_tasks_0-1.ckpt").write_bytes(b"not a checkpoint")
+    resumed = evaluate_line(2, store=tmp_path, identity={"run": 1})
+    for method in METHODS:
+        np.testing.assert_allclose(
+            resumed["whole"].returns[method][:, 2], whole["whole"].returns[method][:, 2] + 1000
+        )
+        np.testing.assert_allclose(
+            resumed["whole"].returns[method][:, :2], whole["whole"].returns[method][:, :2]
+        )
+    assert_trees_close(resumed["two"], whole["two"])  # the unreadable batch is computed again
+
+    summary = evaluate_line(2, keep_rollouts=False)
+    assert (
+        summary["whole"].real is None
+        and summary["whole"].imagined is None
+        and summary["two"].evaluated is None
+    )
+    assert_trees_close(summary["whole"].returns, whole["whole"].returns)
+    assert_trees_close(summary["two"].physics, whole["two"].physics)
 
 
 def test_diverged_steps_are_counted_flagged_and_fail_the_run(tmp_path):

@@ -132,6 +132,7 @@ def test_quick_run_writes_the_results_contract(finished_run):
         "figures/learning_curve.png",
     ):
         assert (finished_run / name).is_file(), name
+    assert not (finished_run / "evaluation").exists()  # its batches are in results.json
     history = [json.loads(line) for line in (finished_run / "logs/meta_train.jsonl").read_text().splitlines()]
     diagnosed = [row["iteration"] for row in history if "iteration" in row]
     assert diagnosed == [0, 10, 20, 30, 39]  # every 10 iterations (the default) and the last
@@ -229,6 +230,29 @@ def test_killed_run_resumes_to_the_same_results(finished_run, tmp_path):
     assert "resuming" in (out / "logs" / "run.log").read_text()
     rows = lambda p: json.loads((p / "results.json").read_text())["rows"]
     assert rows(out) == rows(finished_run)
+
+
+def test_interrupted_evaluation_resumes_from_its_stored_batches(capsys, finished_run, tmp_path, monkeypatch):
+    """Interrupted after the evaluation, a run keeps its evaluated batches in ``evaluation/``;
+    run again, it loads them, reports what the finished run reported, and removes them."""
+    from mwcnp_jax import report
+
+    def interrupt(*args):
+        raise KeyboardInterrupt
+
+    out = tmp_path / "interrupted"
+    argv = [*TINY, "--out", str(out), "--reuse-training-from", str(finished_run)]
+    with monkeypatch.context() as patch:
+        patch.setattr(report, "results_record", interrupt)  # the stage right after the evaluation
+        code, _ = run_in_process(capsys, argv)
+    assert code == 130 and not (out / "results.json").exists()
+    stored = sorted((out / "evaluation").iterdir())
+    assert stored and all(path.suffix == ".ckpt" for path in stored)
+    code, err = run_in_process(capsys, argv)
+    assert code == 0, err[-3000:]
+    assert f"{len(stored)} of {len(stored)} batches loaded" in (out / "logs" / "run.log").read_text()
+    rows = lambda p: json.loads((p / "results.json").read_text())["rows"]
+    assert rows(out) == rows(finished_run) and not (out / "evaluation").exists()
 
 
 def test_evaluation_only_run_reuses_the_trained_models(capsys, finished_run, tmp_path):
