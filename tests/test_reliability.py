@@ -104,8 +104,9 @@ def test_partial_run_with_other_config_is_refused(capsys, tmp_path):
 
 
 def test_partial_run_resumes_with_other_evaluation_settings(tmp_path):
-    """Nothing is evaluated before the last stage, so eval.* may change on resume (a smaller
-    batch where the evaluation ran out of memory); config.json then records the new settings."""
+    """eval.* may change on resume (a smaller batch where the evaluation ran out of memory);
+    config.json then records the new settings (batches stored under the old ones no longer match
+    and are computed again: test_adapt)."""
     from mwcnp_jax.pipeline import prepare_run_folder
 
     out = mark_run_folder(tmp_path)
