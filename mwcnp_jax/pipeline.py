@@ -20,6 +20,7 @@ its checkpoint after each chunk; a run started again with the same command resum
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 import logging
 import shutil
@@ -591,6 +592,10 @@ def evaluate_stage(
         result = seed_map(one_seed, len(seeds))(meta_params, cnp_model, keys)
         return result if keep_rollouts else result._replace(real=None, imagined=None, evaluated=None)
 
+    @functools.cache
+    def output_shapes():  # of every batch (one size, the context size traced): traced on first need
+        return jax.eval_shape(evaluate, meta_params, cnp_model, keys, 0, jnp.zeros(size, jnp.int32), 0)
+
     models = models_digest(meta_params, cnp_model) if store is not None else None
     results, n_loaded = {}, 0
     with tqdm(total=len(settings) * len(batches), desc="evaluate", unit="batch", dynamic_ncols=True) as bar:
@@ -603,7 +608,7 @@ def evaluate_stage(
                 args = (meta_params, cnp_model, keys, n, jnp.asarray(padded), int(batch[0]))
                 path = None if store is None else store / f"{setting.name}_tasks_{batch[0]}-{batch[-1]}.ckpt"
                 meta = batch_identity(identity, setting.name, target_ids[batch], size, models)
-                part, loaded = _evaluated_batch(evaluate, args, batch.size, path, meta)
+                part, loaded = _evaluated_batch(evaluate, args, batch.size, path, meta, output_shapes)
                 parts.append(part)
                 n_loaded += loaded
                 bar.update()
@@ -639,11 +644,10 @@ def batch_identity(
     }
 
 
-def _evaluated_batch(evaluate, args: tuple, n_kept: int, path: Path | None, meta: dict):
+def _evaluated_batch(evaluate, args: tuple, n_kept: int, path: Path | None, meta: dict, shapes):
     """``evaluate(*args)`` on the host, cut to its first ``n_kept`` tasks (the rest pad the
     batch); with ``path``, loaded from there where it was saved with ``meta``, else computed and
-    saved there -> ``(part, whether it was loaded)``."""
-    shapes = lambda: jax.eval_shape(evaluate, *args)
+    saved there -> ``(part, whether it was loaded)``. ``shapes()``: ``evaluate``'s output shapes."""
     part = None if path is None else _stored_batch(path, meta, n_kept, shapes)
     if part is not None:
         return part, True
@@ -656,7 +660,7 @@ def _evaluated_batch(evaluate, args: tuple, n_kept: int, path: Path | None, meta
 def _stored_batch(path: Path, meta: dict, n_kept: int, shapes):
     """The evaluation batch saved in ``path`` if its metadata are ``meta``, else None (missing,
     unreadable or computed otherwise: the caller computes it again). ``shapes()``: the padded
-    batch's output shapes (``jax.eval_shape``), traced only where a matching file exists."""
+    batch's output shapes (``jax.eval_shape``), called only where a matching file exists."""
     try:
         if not path.exists() or read_checkpoint_meta(path) != meta:
             return None
