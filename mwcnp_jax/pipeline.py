@@ -577,20 +577,10 @@ def evaluate_stage(
     batch and a digest of the trained models). Run again, the stage loads each batch whose saved
     metadata match and computes the others, so an interrupted evaluation loses one batch at most.
     """
-    cnp = CNP(env.obs_dim, env.act_dim, cnp_cfg)
     target_ids = np.asarray(env.target_task_ids)
     size, batches = task_batches(len(target_ids), eval_cfg.tasks_per_batch, 1 if mesh is None else mesh.size)
     keys = seed_keys(seeds, Stage.EVALUATE)
-
-    evaluator = Evaluator(env, norml_cfg, cnp, eval_cfg, mesh)
-
-    @jax.jit
-    def evaluate(meta_params, cnp_model, keys, n_context, task_ids, first_task):
-        # One compile for every setting and batch: the batches have one size (the last padded).
-        targets = env.task_params(task_ids)
-        one_seed = lambda m, c, k: evaluator.evaluate_tasks(m, c, targets, k, n_context, first_task)
-        result = seed_map(one_seed, len(seeds))(meta_params, cnp_model, keys)
-        return result if keep_rollouts else result._replace(real=None, imagined=None, evaluated=None)
+    evaluate = batch_evaluator(env, norml_cfg, cnp_cfg, eval_cfg, len(seeds), mesh, keep_rollouts)
 
     @functools.cache
     def output_shapes():  # of every batch (one size, the context size traced): traced on first need
@@ -616,6 +606,32 @@ def evaluate_stage(
     if n_loaded:
         log.info("evaluation: %d of %d batches loaded from %s", n_loaded, len(settings) * len(batches), store)
     return results
+
+
+def batch_evaluator(
+    env: Environment,
+    norml_cfg: NormlConfig,
+    cnp_cfg: CNPConfig,
+    eval_cfg: EvalConfig,
+    n_seeds: int,
+    mesh=None,
+    keep_rollouts: bool = True,
+):
+    """The jitted evaluation of one batch of target tasks for ``n_seeds`` training seeds:
+    ``(meta params [seeds], CNP models [seeds], keys [seeds], n_context, task_ids [tasks],
+    first_task) -> TaskEvaluation`` with leaves ``[seeds, tasks, eval_seeds, ...]`` (rollouts
+    ``None`` without ``keep_rollouts``). One compile serves every setting (``n_context`` is traced)
+    and every batch of one size; ``first_task`` offsets the per-task keys."""
+    evaluator = Evaluator(env, norml_cfg, CNP(env.obs_dim, env.act_dim, cnp_cfg), eval_cfg, mesh)
+
+    @jax.jit
+    def evaluate(meta_params, cnp_model, keys, n_context, task_ids, first_task):
+        targets = env.task_params(task_ids)
+        one_seed = lambda m, c, k: evaluator.evaluate_tasks(m, c, targets, k, n_context, first_task)
+        result = seed_map(one_seed, n_seeds)(meta_params, cnp_model, keys)
+        return result if keep_rollouts else result._replace(real=None, imagined=None, evaluated=None)
+
+    return evaluate
 
 
 def _evaluation_identity(cfg: ExperimentConfig) -> dict:
@@ -756,6 +772,17 @@ def load_trained(src: Path, cfg: ExperimentConfig, seeds: tuple[int, ...]):
     return load_finished_checkpoints(src, cfg.env, cfg.norml, cfg.cnp, seeds, stage_chunks(cfg))
 
 
+def initial_states(env: Environment, norml_cfg: NormlConfig, cnp_cfg: CNPConfig, seeds: tuple[int, ...]):
+    """The meta-training and CNP training states of ``seeds`` before training (leaves
+    ``[seeds, ...]``; the CNP's normalizer the identity): a run's checkpoints restore into them,
+    and ``jax.eval_shape`` of this gives their shapes without computing them."""
+    meta_state = _initial_meta_state(MetaTrainer(env, norml_cfg), seeds)
+    identity = Normalizer.identity(env.obs_dim, env.act_dim)
+    cnp_trainer = CNPTrainer(CNP(env.obs_dim, env.act_dim, cnp_cfg))
+    cnp_state = _initial_cnp_state(cnp_trainer, seeds, stack_trees([identity] * len(seeds)))
+    return meta_state, cnp_state
+
+
 def load_finished_checkpoints(
     src: Path,
     env: Environment,
@@ -766,13 +793,10 @@ def load_finished_checkpoints(
 ):
     """The finished checkpoints of run folder ``src`` (``n_chunks``: as :func:`stage_chunks`)
     -> ``(meta params [seeds], CNP models [seeds], meta-training history, CNP history)``."""
-    meta_template = _initial_meta_state(MetaTrainer(env, norml_cfg), seeds)
+    meta_template, cnp_template = initial_states(env, norml_cfg, cnp_cfg, seeds)
     meta_state, meta_meta = _finished_checkpoint(
         src / "checkpoints" / "meta.ckpt", meta_template, n_chunks["meta.ckpt"], "meta-training"
     )
-    identity = Normalizer.identity(env.obs_dim, env.act_dim)
-    cnp_trainer = CNPTrainer(CNP(env.obs_dim, env.act_dim, cnp_cfg))
-    cnp_template = _initial_cnp_state(cnp_trainer, seeds, stack_trees([identity] * len(seeds)))
     cnp_state, cnp_meta = _finished_checkpoint(
         src / "checkpoints" / "cnp.ckpt", cnp_template, n_chunks["cnp.ckpt"], "CNP training"
     )
