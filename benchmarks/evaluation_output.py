@@ -15,12 +15,11 @@ from __future__ import annotations
 import importlib
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 
 from benchmarks import common
 from mwcnp_jax.config import Stage
-from mwcnp_jax.pipeline import batch_evaluator, initial_states, seed_keys, task_batches
+from mwcnp_jax.pipeline import batch_evaluator, batch_output_shapes, initial_states, seed_keys, task_batches
 
 SEEDS = (0, 1, 2)
 
@@ -35,15 +34,15 @@ def output_bytes(cfg, seeds: tuple[int, ...] = SEEDS) -> dict:
     env = cfg.env
     size, batches = task_batches(len(env.target_task_ids), cfg.eval.tasks_per_batch)
     meta_state, cnp_state = jax.eval_shape(lambda: initial_states(env, cfg.norml, cfg.cnp, seeds))
-    args = (meta_state.params, cnp_state.model, seed_keys(seeds, Stage.EVALUATE), env.horizon)
-    args = (*args, jnp.zeros(size, jnp.int32), 0)
-    shapes = jax.eval_shape(batch_evaluator(env, cfg.norml, cfg.cnp, cfg.eval, len(seeds)), *args)
-    kept = shapes._replace(real=None, imagined=None, evaluated=None)
+    evaluate = batch_evaluator(env, cfg.norml, cfg.cnp, cfg.eval, len(seeds))
+    shapes = batch_output_shapes(
+        evaluate, meta_state.params, cnp_state.model, seed_keys(seeds, Stage.EVALUATE), size
+    )
     return {
         "tasks_per_batch": size,
         "batches": len(batches) * len(cfg.spec.settings),
         "with_rollouts": nbytes(shapes),
-        "without": nbytes(kept),
+        "without": nbytes(shapes.without_rollouts()),
     }
 
 

@@ -93,14 +93,19 @@ class EvalConfig:
 
 
 class TaskEvaluation(NamedTuple):
-    """Results for one (task, seed); batched ones carry leading ``[tasks, seeds]`` axes."""
+    """Results for one (task, seed); batched ones carry leading ``[tasks, seeds]`` axes. The
+    three rollout fields are ``None`` in :meth:`without_rollouts`."""
 
     returns: dict  # method -> [] mean undiscounted return over the evaluation rollouts
-    real: Transition  # [T] the real rollout the adaptation saw (mask cut to the context)
-    imagined: Transition  # [n_kept_imagined, T]
-    evaluated: dict  # method -> Transition [T], the first evaluation rollout
+    real: Transition | None  # [T] the real rollout the adaptation saw (mask cut to the context)
+    imagined: Transition | None  # [n_kept_imagined, T]
+    evaluated: dict | None  # method -> Transition [T], the first evaluation rollout
     episode_length: dict  # "real" / "imagined" -> [] mean length under the meta-policy
     physics: dict  # "adaptation" / each method -> [2] int32 (diverged steps, steps) of its real rollouts
+
+    def without_rollouts(self) -> TaskEvaluation:
+        """The returns, episode lengths and physics counts alone (rollouts ``None``)."""
+        return self._replace(real=None, imagined=None, evaluated=None)
 
 
 def first_transitions(rollout: Transition, n: int | jax.Array | None) -> Transition:

@@ -582,9 +582,7 @@ def evaluate_stage(
     keys = seed_keys(seeds, Stage.EVALUATE)
     evaluate = batch_evaluator(env, norml_cfg, cnp_cfg, eval_cfg, len(seeds), mesh, keep_rollouts)
 
-    @functools.cache
-    def output_shapes():  # of every batch (one size, the context size traced): traced on first need
-        return jax.eval_shape(evaluate, meta_params, cnp_model, keys, 0, jnp.zeros(size, jnp.int32), 0)
+    output_shapes = functools.cache(lambda: batch_output_shapes(evaluate, meta_params, cnp_model, keys, size))
 
     models = models_digest(meta_params, cnp_model) if store is not None else None
     results, n_loaded = {}, 0
@@ -596,9 +594,11 @@ def evaluate_stage(
                 bar.set_postfix_str(f"{setting.name}, tasks {batch[0]}-{batch[-1]}")
                 padded = np.resize(target_ids[batch], size)  # repeats, dropped below
                 args = (meta_params, cnp_model, keys, n, jnp.asarray(padded), int(batch[0]))
-                path = None if store is None else store / f"{setting.name}_tasks_{batch[0]}-{batch[-1]}.ckpt"
-                meta = batch_identity(identity, setting.name, target_ids[batch], size, models)
-                part, loaded = _evaluated_batch(evaluate, args, batch.size, path, meta, output_shapes)
+                saved_as = None
+                if store is not None:
+                    meta = batch_identity(identity, setting.name, target_ids[batch], size, models)
+                    saved_as = (store / f"{setting.name}_tasks_{batch[0]}-{batch[-1]}.ckpt", meta)
+                part, loaded = _evaluated_batch(evaluate, args, batch.size, saved_as, output_shapes)
                 parts.append(part)
                 n_loaded += loaded
                 bar.update()
@@ -629,9 +629,15 @@ def batch_evaluator(
         targets = env.task_params(task_ids)
         one_seed = lambda m, c, k: evaluator.evaluate_tasks(m, c, targets, k, n_context, first_task)
         result = seed_map(one_seed, n_seeds)(meta_params, cnp_model, keys)
-        return result if keep_rollouts else result._replace(real=None, imagined=None, evaluated=None)
+        return result if keep_rollouts else result.without_rollouts()
 
     return evaluate
+
+
+def batch_output_shapes(evaluate, meta_params, cnp_model, keys: jax.Array, size: int):
+    """The output shapes of :func:`batch_evaluator`'s ``evaluate`` for batches of ``size`` target
+    tasks (every setting's: the context size is traced), from ``jax.eval_shape``: nothing runs."""
+    return jax.eval_shape(evaluate, meta_params, cnp_model, keys, 0, jnp.zeros(size, jnp.int32), 0)
 
 
 def _evaluation_identity(cfg: ExperimentConfig) -> dict:
@@ -660,15 +666,17 @@ def batch_identity(
     }
 
 
-def _evaluated_batch(evaluate, args: tuple, n_kept: int, path: Path | None, meta: dict, shapes):
+def _evaluated_batch(evaluate, args: tuple, n_kept: int, saved_as: tuple[Path, dict] | None, shapes):
     """``evaluate(*args)`` on the host, cut to its first ``n_kept`` tasks (the rest pad the
-    batch); with ``path``, loaded from there where it was saved with ``meta``, else computed and
-    saved there -> ``(part, whether it was loaded)``. ``shapes()``: ``evaluate``'s output shapes."""
-    part = None if path is None else _stored_batch(path, meta, n_kept, shapes)
+    batch); with ``saved_as = (path, meta)``, loaded from ``path`` where it was saved with
+    ``meta``, else computed and saved there -> ``(part, whether it was loaded)``. ``shapes()``:
+    ``evaluate``'s output shapes."""
+    part = None if saved_as is None else _stored_batch(*saved_as, n_kept, shapes)
     if part is not None:
         return part, True
     part = jax.tree_util.tree_map(lambda x: x[:, :n_kept], to_host(evaluate(*args)))
-    if path is not None:
+    if saved_as is not None:
+        path, meta = saved_as
         save_checkpoint(path, part, meta)
     return part, False
 
