@@ -117,9 +117,19 @@ def test_cnp_termination_head_learns_when_episodes_end(env):
     prob = np.asarray(
         jax.vmap(cnp.termination_prob, in_axes=(None, 0, 0, 0))(state.model, latents, obs, action)
     )
-    recall = (prob[done] > 0.5).mean()
-    false_positive_rate = (prob[mask & ~done] > 0.5).mean()
-    assert recall > 0.4 and false_positive_rate < 0.03, (recall, false_positive_rate)
+    at_ends, elsewhere = prob[done], prob[mask & ~done]
+    # Ranking, not a 0.5 threshold: ends are 3.5% of the steps, and how many cross 0.5 after
+    # 600 steps swings with the initial weights (recall 0.10-0.56 over 5 seeds, AUC 0.978-0.989).
+    assert area_under_roc(at_ends, elsewhere) > 0.95
+    assert at_ends.mean() > 10 * elsewhere.mean(), (at_ends.mean(), elsewhere.mean())
+
+
+def area_under_roc(positives: np.ndarray, negatives: np.ndarray) -> float:
+    """P(a positive scores above a negative), ties counted half: the Mann-Whitney statistic."""
+    negatives = np.sort(negatives)
+    below = np.searchsorted(negatives, positives, side="left")
+    not_above = np.searchsorted(negatives, positives, side="right")
+    return float((below + not_above).sum() / (2 * len(positives) * len(negatives)))
 
 
 def reference_normalised(sensed: np.ndarray) -> np.ndarray:
