@@ -16,8 +16,8 @@ from collections.abc import Sequence
 from pathlib import Path
 
 from experiments.cli import default_prng, fail
-from mwcnp_jax.envs import make
 from mwcnp_jax.io import FileFormatError, read_json
+from mwcnp_jax.runs import env_from_record
 
 
 def experiment_spec(env_name: str):
@@ -40,8 +40,7 @@ def redraw(run: Path) -> tuple[list[str], list[str]]:
     finished = {"env", "metric", "rows", "target_task_ids"} <= record.keys()
     if not finished or not {"env", "prng_impl"} <= config.keys():
         raise FileFormatError(f"{run} does not hold a finished run (config.json and results.json)")
-    env_fields = dict(config["env"])
-    env = make(env_fields.pop("name"), **env_fields)
+    env = env_from_record(config["env"])  # as load_run reads it: fields older versions wrote are left out
     with default_prng(config["prng_impl"]):  # the task parameters the figures are drawn against
         drawn = report.write_figures(env, experiment_spec(env.name), None, record, run / "figures")
     return drawn, [line for line in report.paired_lines(report.paired_rows(record)) if line]

@@ -37,12 +37,17 @@ def _from_record(cls: type, record: dict) -> Any:
     return cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in record.items() if k in names})
 
 
+def env_from_record(record: dict) -> Environment:
+    """The environment of a run's ``config.json`` ``env`` section (``name`` picks its class)."""
+    return _from_record(type(make(record["name"])), record)
+
+
 def config_sections(record: dict) -> dict:
     """The nested config dataclasses of a run's ``config.json`` ``record``: env, norml, cnp, eval."""
     from mwcnp_jax.adapt import EvalConfig
 
     return {
-        "env": _from_record(type(make(record["env"]["name"])), record["env"]),
+        "env": env_from_record(record["env"]),
         "norml": _from_record(NormlConfig, record["norml"]),
         "cnp": _from_record(CNPConfig, record["cnp"]),
         "eval": _from_record(EvalConfig, record.get("eval", {})),

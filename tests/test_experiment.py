@@ -178,9 +178,9 @@ def test_figures_are_redrawn_against_the_tasks_the_run_drew(tmp_path, monkeypatc
     ids = list(env.target_task_ids)
     run = tmp_path / "run"
     run.mkdir()
-    (run / "config.json").write_text(
-        json.dumps({"env": {"name": "walker", "num_target_tasks": 3}, "prng_impl": "rbg"})
-    )
+    # obs_dim: a fixed fact of the env that older versions wrote into config.json; it is left out
+    walker = {"name": "walker", "num_target_tasks": 3, "obs_dim": 17}
+    (run / "config.json").write_text(json.dumps({"env": walker, "prng_impl": "rbg"}))
     record = {"env": "walker", "metric": "post_update_return", "rows": [], "target_task_ids": ids}
     (run / "results.json").write_text(json.dumps(record))
     drawn_against = []
