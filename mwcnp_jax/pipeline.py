@@ -909,7 +909,7 @@ def _run_stages(
         spec.settings,
         seeds,
         mesh,
-        keep_rollouts=bool(report.NEEDS_ROLLOUTS & set(spec.figures)),
+        keep_rollouts=report.needs_rollouts(spec.figures),
         store=store,
         identity=_evaluation_identity(cfg),
     )

@@ -530,12 +530,17 @@ FIGURES = {
 NEEDS_ROLLOUTS = frozenset({"point_trajectories"})  # the others are drawn from the record alone
 
 
+def needs_rollouts(figures) -> bool:
+    """Whether any of the named ``figures`` draws the evaluation's rollouts."""
+    return bool(NEEDS_ROLLOUTS & set(figures))
+
+
 def write_figures(env, spec, evaluations, record, folder: Path) -> list[str]:
     """All of ``spec.figures``; ``evaluations`` as for :func:`results_record`, or ``None`` to draw
     only the figures a stored ``results.json`` record holds the data of. -> the names drawn."""
     folder.mkdir(parents=True, exist_ok=True)
     merged = None if evaluations is None else {name: merge_seeds(e) for name, e in evaluations.items()}
-    drawn = [name for name in spec.figures if merged is not None or name not in NEEDS_ROLLOUTS]
+    drawn = [name for name in spec.figures if merged is not None or not needs_rollouts([name])]
     for name in drawn:
         FIGURES[name](env, spec, merged, record, folder)
     return drawn
