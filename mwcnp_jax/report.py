@@ -540,7 +540,7 @@ def write_figures(env, spec, evaluations, record, folder: Path) -> list[str]:
     only the figures a stored ``results.json`` record holds the data of. -> the names drawn."""
     folder.mkdir(parents=True, exist_ok=True)
     merged = None if evaluations is None else {name: merge_seeds(e) for name, e in evaluations.items()}
-    drawn = [name for name in spec.figures if merged is not None or not needs_rollouts([name])]
+    drawn = [name for name in spec.figures if merged is not None or name not in NEEDS_ROLLOUTS]
     for name in drawn:
         FIGURES[name](env, spec, merged, record, folder)
     return drawn

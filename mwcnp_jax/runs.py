@@ -12,7 +12,7 @@ from pathlib import Path
 from typing import Any, NamedTuple
 
 from mwcnp_jax.cnp import CNP, CNPConfig, CNPModel, Normalizer
-from mwcnp_jax.envs import make
+from mwcnp_jax.envs import env_class
 from mwcnp_jax.envs.base import Environment
 from mwcnp_jax.io import read_json
 from mwcnp_jax.norml import MetaParams, NormlConfig
@@ -39,7 +39,7 @@ def _from_record(cls: type, record: dict) -> Any:
 
 def env_from_record(record: dict) -> Environment:
     """The environment of a run's ``config.json`` ``env`` section (``name`` picks its class)."""
-    return _from_record(type(make(record["name"])), record)
+    return _from_record(env_class(record["name"]), record)
 
 
 def config_sections(record: dict) -> dict:

@@ -5,6 +5,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from scipy import stats
 
 from mwcnp_jax.cnp import CNP, CNPConfig, CNPTrainer, ContextBatch, fit_normalizer, to_device_dataset
 from mwcnp_jax.envs.cartpole import CartpoleEnv, CartpoleParams, CartpoleState
@@ -120,16 +121,10 @@ def test_cnp_termination_head_learns_when_episodes_end(env):
     at_ends, elsewhere = prob[done], prob[mask & ~done]
     # Ranking, not a 0.5 threshold: ends are 3.5% of the steps, and how many cross 0.5 after
     # 600 steps swings with the initial weights (recall 0.10-0.56 over 5 seeds, AUC 0.978-0.989).
-    assert area_under_roc(at_ends, elsewhere) > 0.95
+    # AUC: P(an end scores above another step), ties counted half (the Mann-Whitney U statistic)
+    auc = stats.mannwhitneyu(at_ends, elsewhere).statistic / (len(at_ends) * len(elsewhere))
+    assert auc > 0.95
     assert at_ends.mean() > 10 * elsewhere.mean(), (at_ends.mean(), elsewhere.mean())
-
-
-def area_under_roc(positives: np.ndarray, negatives: np.ndarray) -> float:
-    """P(a positive scores above a negative), ties counted half: the Mann-Whitney statistic."""
-    negatives = np.sort(negatives)
-    below = np.searchsorted(negatives, positives, side="left")
-    not_above = np.searchsorted(negatives, positives, side="right")
-    return float((below + not_above).sum() / (2 * len(positives) * len(negatives)))
 
 
 def reference_normalised(sensed: np.ndarray) -> np.ndarray:

@@ -19,13 +19,17 @@ class UnknownEnvironmentError(ValueError):
     pass
 
 
-def make(name: str, **config) -> Environment:
-    """Build the environment registered as ``name`` with static ``config`` fields."""
+def env_class(name: str) -> type[Environment]:
+    """The environment class registered as ``name``."""
     if name not in _REGISTRY:
         raise UnknownEnvironmentError(f"unknown environment {name!r}; choose one of {', '.join(ENV_NAMES)}")
     module_name, class_name = _REGISTRY[name]
-    env_class = getattr(importlib.import_module(module_name), class_name)
-    return env_class(**config)
+    return getattr(importlib.import_module(module_name), class_name)
 
 
-__all__ = ["Environment", "StepResult", "make", "ENV_NAMES", "UnknownEnvironmentError"]
+def make(name: str, **config) -> Environment:
+    """Build the environment registered as ``name`` with static ``config`` fields."""
+    return env_class(name)(**config)
+
+
+__all__ = ["Environment", "StepResult", "make", "env_class", "ENV_NAMES", "UnknownEnvironmentError"]
