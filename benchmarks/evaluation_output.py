@@ -18,6 +18,7 @@ import jax
 import numpy as np
 
 from benchmarks import common
+from experiments.cli import default_prng
 from mwcnp_jax.config import Stage
 from mwcnp_jax.pipeline import batch_evaluator, batch_output_shapes, initial_states, seed_keys, task_batches
 
@@ -48,11 +49,11 @@ def output_bytes(cfg, seeds: tuple[int, ...] = SEEDS) -> dict:
 
 def run(quick: bool, out) -> dict:
     names = ("point", "cartpole") if quick else ("point", "cartpole", "walker")
-    jax.config.update("jax_default_prng_impl", "rbg")  # the experiments' PRNG (its keys' shapes)
     records = []
     for name in names:
         cfg = importlib.import_module(f"experiments.{name}").PRESETS["paper"]
-        records.append({"experiment": name, **output_bytes(cfg)})
+        with default_prng(cfg.prng_impl):  # the run's PRNG: its keys' shapes
+            records.append({"experiment": name, **output_bytes(cfg)})
     mib = lambda n: f"{n / 2**20:.2f} MiB"
     rows = [
         [

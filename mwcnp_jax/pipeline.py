@@ -47,6 +47,7 @@ from mwcnp_jax.norml import MetaTrainer, NormlConfig
 from mwcnp_jax.progress import RunProgress
 from mwcnp_jax.rollout import stack_trees
 from mwcnp_jax.run_folder import RunFolderError, RunFolderLock, check_output_path, claim_run_folder, clear_run
+from mwcnp_jax.runs import config_from_record
 from mwcnp_jax.schemas import CHECKPOINT_META, check, config_schema, read_checked
 from mwcnp_jax.sharding import available_devices, batch_mesh, to_host
 
@@ -766,7 +767,12 @@ def load_trained(src: Path, cfg: ExperimentConfig, seeds: tuple[int, ...]):
     -> ``(meta params [seeds], CNP models [seeds], meta-training history, CNP history)``."""
     if Path(cfg.out).resolve() == src.resolve():
         raise RunFolderError("--reuse-training-from must name another folder than --out")
-    saved = _training_fields(read_config_record(src / "config.json", cfg))
+    saved_record = read_config_record(src / "config.json", cfg)
+    try:  # a key that is neither a field nor a fact (a field renamed since) is refused here
+        config_from_record(saved_record, cfg.spec)
+    except FileFormatError as err:
+        raise FileFormatError(f"{src / 'config.json'}: {err}") from None
+    saved = _training_fields(saved_record)
     wanted = _training_fields(config_record(cfg))
     # a field the saved run did not record yet ran with that field's default; keys only the saved
     # record has are facts older versions wrote as settings (env.obs_dim)

@@ -14,7 +14,7 @@ from typing import Any, NamedTuple
 from mwcnp_jax.cnp import CNP, CNPConfig, CNPModel, Normalizer
 from mwcnp_jax.envs import env_class
 from mwcnp_jax.envs.base import Environment
-from mwcnp_jax.io import read_json
+from mwcnp_jax.io import FileFormatError, read_json
 from mwcnp_jax.norml import MetaParams, NormlConfig
 
 
@@ -30,11 +30,24 @@ class Run(NamedTuple):
     normalizer: Normalizer  # the CNP's dataset statistics (also cnp_model.normalizer)
 
 
-def _from_record(cls: type, record: dict) -> Any:
-    """A config dataclass from its ``config.json`` section (lists back to tuples; keys that are
-    not init fields of ``cls``, such as an env's fixed facts, left out)."""
+def _init_fields(cls: type, record: dict) -> dict:
+    """The items of a ``config.json`` section ``record`` that are init fields of ``cls`` (lists
+    back to tuples). Keys that are facts of ``cls`` rather than fields (an env's ``obs_dim``,
+    written by earlier versions) are left out; any other key is refused, so a field renamed or
+    removed since the run was written is not silently replaced by its default."""
     names = {f.name for f in dataclasses.fields(cls) if f.init}
-    return cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in record.items() if k in names})
+    unknown = sorted(k for k in record if k not in names and not hasattr(cls, k))
+    if unknown:
+        raise FileFormatError(
+            f"{cls.__name__} has no field {', '.join(map(repr, unknown))} "
+            "(written by another version of mwcnp_jax?)"
+        )
+    return {k: tuple(v) if isinstance(v, list) else v for k, v in record.items() if k in names}
+
+
+def _from_record(cls: type, record: dict) -> Any:
+    """A config dataclass from its ``config.json`` section."""
+    return cls(**_init_fields(cls, record))
 
 
 def env_from_record(record: dict) -> Environment:
@@ -65,11 +78,10 @@ def config_from_record(record: dict, spec) -> Any:
     from mwcnp_jax.config import ExperimentConfig
 
     nested = config_sections(record)
-    names = {f.name for f in dataclasses.fields(ExperimentConfig) if f.init}
     top = {
         k: v
-        for k, v in record.items()
-        if k in names and k not in nested and k not in ("out", "reuse_training_from")
+        for k, v in _init_fields(ExperimentConfig, record).items()
+        if k not in nested and k not in ("out", "reuse_training_from")
     }
     return ExperimentConfig(**top, **nested, spec=spec)
 

@@ -13,6 +13,7 @@ from mwcnp_jax.checkpoint import save_checkpoint
 from mwcnp_jax.data import DatasetError, DatasetWriter, load_dataset
 from mwcnp_jax.pipeline import config_record
 from mwcnp_jax.run_folder import mark_run_folder
+from mwcnp_jax.runs import config_sections
 
 QUICK = [
     "--preset",
@@ -164,6 +165,22 @@ def test_checkpoint_metadata_of_the_wrong_shape_is_refused_before_any_work(
     line = one_error_line(capsys, point.main, [*QUICK, "--out", str(out)])
     assert f"checkpoints/{checkpoint} metadata: {message}" in line, line
     assert not (out / "dataset").exists()  # refused before meta-training started
+
+
+def test_a_reused_run_config_with_a_field_this_version_lacks_is_refused(capsys, tmp_path):
+    """A key that is neither a field nor a fact of its section (a field renamed since the run
+    was written) is named, not replaced by the field's default; a fact such as ``obs_dim``,
+    which earlier versions wrote into the env section, is left out."""
+    src = _resumable_folder(tmp_path / "src")
+    record = json.loads((src / "config.json").read_text())
+    assert config_sections({**record, "env": {**record["env"], "obs_dim": 2}})["env"].obs_dim == 2
+    record["env"]["rotation_range"] = [0.0, 1.0]
+    (src / "config.json").write_text(json.dumps(record))
+    line = one_error_line(
+        capsys, point.main, [*QUICK, "--out", str(tmp_path / "run"), "--reuse-training-from", str(src)]
+    )
+    assert "PointEnv has no field 'rotation_range'" in line, line
+    assert not (tmp_path / "run").exists()
 
 
 def test_a_resumed_run_config_of_the_wrong_shape_names_the_key(capsys, tmp_path):
