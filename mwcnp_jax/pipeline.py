@@ -586,6 +586,7 @@ def evaluate_stage(
     output_shapes = functools.cache(lambda: batch_output_shapes(evaluate, meta_params, cnp_model, keys, size))
 
     models = models_digest(meta_params, cnp_model) if store is not None else None
+    computed_by = _computed_by() if store is not None else {}
     results, n_loaded = {}, 0
     with tqdm(total=len(settings) * len(batches), desc="evaluate", unit="batch", dynamic_ncols=True) as bar:
         for setting in settings:
@@ -598,7 +599,11 @@ def evaluate_stage(
                 saved_as = None
                 if store is not None:
                     meta = batch_identity(identity, setting.name, target_ids[batch], size, models)
-                    saved_as = (store / f"{setting.name}_tasks_{batch[0]}-{batch[-1]}.ckpt", meta)
+                    saved_as = (
+                        store / f"{setting.name}_tasks_{batch[0]}-{batch[-1]}.ckpt",
+                        meta,
+                        computed_by,
+                    )
                 part, loaded = _evaluated_batch(evaluate, args, batch.size, saved_as, output_shapes)
                 parts.append(part)
                 n_loaded += loaded
@@ -667,27 +672,37 @@ def batch_identity(
     }
 
 
-def _evaluated_batch(evaluate, args: tuple, n_kept: int, saved_as: tuple[Path, dict] | None, shapes):
+def _computed_by() -> dict:
+    """Who computes an evaluation batch: the git state (:func:`provenance.git_commit`) and the
+    device kind, recorded beside the batch, not part of what it must match to be reused."""
+    return {"git": provenance.git_commit(), "device": provenance.devices()["device_kind"]}
+
+
+def _evaluated_batch(evaluate, args: tuple, n_kept: int, saved_as: tuple[Path, dict, dict] | None, shapes):
     """``evaluate(*args)`` on the host, cut to its first ``n_kept`` tasks (the rest pad the
-    batch); with ``saved_as = (path, meta)``, loaded from ``path`` where it was saved with
-    ``meta``, else computed and saved there -> ``(part, whether it was loaded)``. ``shapes()``:
-    ``evaluate``'s output shapes."""
-    part = None if saved_as is None else _stored_batch(*saved_as, n_kept, shapes)
+    batch); with ``saved_as = (path, meta, computed_by)``, loaded from ``path`` where it was saved
+    with ``meta``, else computed and saved there with ``meta`` and ``"computed"``:
+    ``computed_by`` (:func:`_computed_by`) and the batch's seconds (its compile included)
+    -> ``(part, whether it was loaded)``. ``shapes()``: ``evaluate``'s output shapes."""
+    part = None if saved_as is None else _stored_batch(*saved_as[:2], n_kept, shapes)
     if part is not None:
         return part, True
+    start = time.perf_counter()
     part = jax.tree_util.tree_map(lambda x: x[:, :n_kept], to_host(evaluate(*args)))
     if saved_as is not None:
-        path, meta = saved_as
-        save_checkpoint(path, part, meta)
+        path, meta, computed_by = saved_as
+        computed = {**computed_by, "seconds": round(time.perf_counter() - start, 3)}
+        save_checkpoint(path, part, {**meta, "computed": computed})
     return part, False
 
 
 def _stored_batch(path: Path, meta: dict, n_kept: int, shapes):
-    """The evaluation batch saved in ``path`` if its metadata are ``meta``, else None (missing,
-    unreadable or computed otherwise: the caller computes it again). ``shapes()``: the padded
-    batch's output shapes (``jax.eval_shape``), called only where a matching file exists."""
+    """The evaluation batch saved in ``path`` if its metadata are ``meta`` (beside what computed
+    it), else None (missing, unreadable or computed otherwise: the caller computes it again).
+    ``shapes()``: the padded batch's output shapes (``jax.eval_shape``), called only where a
+    matching file exists."""
     try:
-        if not path.exists() or read_checkpoint_meta(path) != meta:
+        if not path.exists() or _without_computed(read_checkpoint_meta(path)) != meta:
             return None
         template = jax.tree_util.tree_map(
             lambda s: np.zeros((s.shape[0], n_kept, *s.shape[2:]), s.dtype), shapes()
@@ -696,6 +711,26 @@ def _stored_batch(path: Path, meta: dict, n_kept: int, shapes):
     except FileFormatError as err:
         log.warning("evaluation batch %s is computed again: %s", path.name, err)
         return None
+
+
+def _without_computed(meta: dict) -> dict:
+    return {k: v for k, v in meta.items() if k != "computed"}
+
+
+def stored_batches_computed(store: Path, identity: dict) -> list[dict]:
+    """The ``"computed"`` records (git state, device, seconds) of the evaluation batches in
+    ``store`` that were computed for ``identity`` (:func:`batch_identity`), in file-name order;
+    batches saved before these were recorded are left out. A resumed evaluation's batches may
+    come from several processes, commits or machines."""
+    computed = []
+    for path in sorted(store.glob("*.ckpt")):
+        try:
+            meta = read_checkpoint_meta(path)
+        except FileFormatError:
+            continue
+        if meta.get("identity") == identity and "computed" in meta:
+            computed.append(meta["computed"])
+    return computed
 
 
 def task_batches(n_tasks: int, per_batch: int, multiple: int = 1) -> tuple[int, list[np.ndarray]]:
@@ -920,13 +955,21 @@ def _run_stages(
         identity=_evaluation_identity(cfg),
     )
     seconds["evaluate"] = time.perf_counter() - start
+    batches_computed = stored_batches_computed(store, _evaluation_identity(cfg))
+    seconds["evaluate_batches"] = sum(c["seconds"] for c in batches_computed)  # across resumes
     start = time.perf_counter()
     record = report.results_record(cfg.env, spec, evaluations, cnp_history, meta_history)
     report.write_figures(cfg.env, spec, evaluations, record, out / "figures")
     report.learning_curve(meta_history, cfg.env.name, out / "figures")
     seconds["report"] = time.perf_counter() - start
     record["stage_seconds"] = seconds
-    record["provenance"] = {**origin, "chunk_sources": provenance.sources(meta_history, cnp_history)}
+    record["provenance"] = {
+        **origin,
+        "chunk_sources": provenance.sources(meta_history, cnp_history),
+        "evaluation_sources": provenance.distinct(
+            [{"git": c["git"], "device": c["device"]} for c in batches_computed]
+        ),
+    }
     record["device_memory"] = provenance.device_memory()
     record["physics_backend"] = physics_backend(cfg.env)  # of the evaluation; meta-train's per chunk
     atomic_write_text(out / "results.md", report.markdown_table(record, spec))

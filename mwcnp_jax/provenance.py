@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import subprocess
 import sys
+from collections.abc import Iterable
 from importlib import metadata
 from pathlib import Path
 
@@ -78,17 +79,25 @@ def git_commit(root: Path = SOURCE_ROOT) -> dict | None:
     return {"commit": commit, "dirty": dirty}
 
 
+def distinct(items: Iterable[dict]) -> list[dict]:
+    """The distinct ``items`` in the order they first appear."""
+    seen: list[dict] = []
+    for item in items:
+        if item not in seen:
+            seen.append(item)
+    return seen
+
+
 def sources(*histories: list[dict]) -> list[dict]:
     """The distinct ``git`` states (:func:`git_commit`) that the chunk rows of the given stage
     histories were computed at, in the order they first appear: a resumed run's chunks may
     come from several commits, or from edited sources (``dirty``)."""
-    seen: list[dict] = []
-    for history in histories:
-        for row in history:
-            state = row.get("git") if "chunk" in row else None
-            if state is not None and state not in seen:
-                seen.append(state)
-    return seen
+    return distinct(
+        row["git"]
+        for history in histories
+        for row in history
+        if "chunk" in row and row.get("git") is not None
+    )
 
 
 def provenance(run_command: str | None = None) -> dict:

@@ -19,7 +19,13 @@ from mwcnp_jax.cnp import CNP, CNPConfig, Normalizer
 from mwcnp_jax.config import ExperimentSpec, Setting
 from mwcnp_jax.envs.base import Environment, StepResult
 from mwcnp_jax.norml import MetaTrainer, NormlConfig, init_meta_params, inner_update, make_networks
-from mwcnp_jax.pipeline import PhysicsDivergedError, check_physics, evaluate_stage, task_batches
+from mwcnp_jax.pipeline import (
+    PhysicsDivergedError,
+    check_physics,
+    evaluate_stage,
+    stored_batches_computed,
+    task_batches,
+)
 
 
 @struct.dataclass
@@ -217,6 +223,10 @@ def test_an_evaluation_resumes_from_the_batches_it_stored(tmp_path):
     assert_trees_close(stored, whole)  # storing changes nothing
     names = sorted(path.name for path in tmp_path.iterdir())
     assert names == [f"{s}_tasks_{t}.ckpt" for s in ("two", "whole") for t in ("0-1", "2-2")]
+    computed = stored_batches_computed(tmp_path, {"run": 1})
+    assert len(computed) == 4 and all(c["seconds"] > 0 and c["device"] for c in computed)
+    assert {c["git"] == computed[0]["git"] for c in computed} == {True}
+    assert stored_batches_computed(tmp_path, {"run": 2}) == []
 
     def mark(name, first, last, meta_change=None):  # a batch whose returns tell it was loaded
         part = jax.tree_util.tree_map(lambda x: x[:, first : last + 1], whole[name])
@@ -224,7 +234,8 @@ def test_an_evaluation_resumes_from_the_batches_it_stored(tmp_path):
         path = tmp_path / f"{name}_tasks_{first}-{last}.ckpt"
         save_checkpoint(path, marked, {**read_checkpoint_meta(path), **(meta_change or {})})
 
-    mark("whole", 2, 2)
+    elsewhere = {"git": None, "device": "another machine", "seconds": 9.0}
+    mark("whole", 2, 2, {"computed": elsewhere})  # what computed a batch is not what it must match
     mark("whole", 0, 1, {"identity": {"run": 2}})  # computed by another run
     (tmp_path / "two_tasks_0-1.ckpt").write_bytes(b"not a checkpoint")
     resumed = evaluate_line(2, store=tmp_path, identity={"run": 1})
@@ -236,6 +247,8 @@ def test_an_evaluation_resumes_from_the_batches_it_stored(tmp_path):
             resumed["whole"].returns[method][:, :2], whole["whole"].returns[method][:, :2]
         )
     assert_trees_close(resumed["two"], whole["two"])  # the unreadable batch is computed again
+    computed = stored_batches_computed(tmp_path, {"run": 1})
+    assert len(computed) == 4 and computed.count(elsewhere) == 1
 
     summary = evaluate_line(2, keep_rollouts=False)
     assert (

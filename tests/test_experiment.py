@@ -253,6 +253,12 @@ def test_interrupted_evaluation_resumes_from_its_stored_batches(capsys, finished
     assert f"{len(stored)} of {len(stored)} batches loaded" in (out / "logs" / "run.log").read_text()
     rows = lambda p: json.loads((p / "results.json").read_text())["rows"]
     assert rows(out) == rows(finished_run) and not (out / "evaluation").exists()
+    # Every batch was computed by the first process (the second loaded them all): their seconds
+    # and their source are the record's.
+    record = json.loads((out / "results.json").read_text())
+    assert record["stage_seconds"]["evaluate_batches"] > 0
+    (source,) = record["provenance"]["evaluation_sources"]
+    assert source == {"git": record["provenance"]["git"], "device": jax.devices()[0].device_kind}
 
 
 def test_evaluation_only_run_reuses_the_trained_models(capsys, finished_run, tmp_path):
