@@ -47,7 +47,7 @@ from mwcnp_jax.norml import MetaTrainer, NormlConfig
 from mwcnp_jax.progress import RunProgress
 from mwcnp_jax.rollout import stack_trees
 from mwcnp_jax.run_folder import RunFolderError, RunFolderLock, check_output_path, claim_run_folder, clear_run
-from mwcnp_jax.runs import config_from_record
+from mwcnp_jax.runs import check_record_fields
 from mwcnp_jax.schemas import CHECKPOINT_META, check, config_schema, read_checked
 from mwcnp_jax.sharding import available_devices, batch_mesh, to_host
 
@@ -804,7 +804,7 @@ def load_trained(src: Path, cfg: ExperimentConfig, seeds: tuple[int, ...]):
         raise RunFolderError("--reuse-training-from must name another folder than --out")
     saved_record = read_config_record(src / "config.json", cfg)
     try:  # a key that is neither a field nor a fact (a field renamed since) is refused here
-        config_from_record(saved_record, cfg.spec)
+        check_record_fields(saved_record)
     except FileFormatError as err:
         raise FileFormatError(f"{src / 'config.json'}: {err}") from None
     saved = _training_fields(saved_record)

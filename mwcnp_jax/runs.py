@@ -55,16 +55,38 @@ def env_from_record(record: dict) -> Environment:
     return _from_record(env_class(record["name"]), record)
 
 
-def config_sections(record: dict) -> dict:
-    """The nested config dataclasses of a run's ``config.json`` ``record``: env, norml, cnp, eval."""
+def _section_classes(record: dict) -> dict[str, type]:
+    """The config dataclass of each nested section of a run's ``config.json`` ``record``."""
     from mwcnp_jax.adapt import EvalConfig
 
     return {
-        "env": env_from_record(record["env"]),
-        "norml": _from_record(NormlConfig, record["norml"]),
-        "cnp": _from_record(CNPConfig, record["cnp"]),
-        "eval": _from_record(EvalConfig, record.get("eval", {})),
+        "env": env_class(record["env"]["name"]),
+        "norml": NormlConfig,
+        "cnp": CNPConfig,
+        "eval": EvalConfig,
     }
+
+
+def _section(record: dict, name: str) -> dict:
+    """Section ``name`` of a run's ``config.json`` ``record`` (``eval``, which the first versions
+    did not write, defaults to empty: its defaults)."""
+    return record.get(name, {}) if name == "eval" else record[name]
+
+
+def config_sections(record: dict) -> dict:
+    """The nested config dataclasses of a run's ``config.json`` ``record``: env, norml, cnp, eval."""
+    return {name: _from_record(cls, _section(record, name)) for name, cls in _section_classes(record).items()}
+
+
+def check_record_fields(record: dict) -> None:
+    """Refuse (``FileFormatError``) a run's ``config.json`` ``record`` with a key that is neither
+    a field nor a fact of its section, without building the config (its env may need an engine
+    this machine lacks, as a run trained on Warp evaluated on native MuJoCo does)."""
+    from mwcnp_jax.config import ExperimentConfig
+
+    _init_fields(ExperimentConfig, record)
+    for name, cls in _section_classes(record).items():
+        _init_fields(cls, _section(record, name))
 
 
 def run_seeds(record: dict) -> tuple[int, ...]:

@@ -13,7 +13,7 @@ from mwcnp_jax.checkpoint import save_checkpoint
 from mwcnp_jax.data import DatasetError, DatasetWriter, load_dataset
 from mwcnp_jax.pipeline import config_record
 from mwcnp_jax.run_folder import mark_run_folder
-from mwcnp_jax.runs import config_sections
+from mwcnp_jax.runs import check_record_fields, config_sections
 
 QUICK = [
     "--preset",
@@ -174,6 +174,12 @@ def test_a_reused_run_config_with_a_field_this_version_lacks_is_refused(capsys, 
     src = _resumable_folder(tmp_path / "src")
     record = json.loads((src / "config.json").read_text())
     assert config_sections({**record, "env": {**record["env"], "obs_dim": 2}})["env"].obs_dim == 2
+    # The fields are checked without building the config: a run trained with an engine this
+    # machine lacks (Walker on Warp, evaluated on native MuJoCo) is still reusable.
+    unbuildable = {**record, "env": {**record["env"], "horizon": -1}}
+    check_record_fields(unbuildable)
+    with pytest.raises(ValueError, match="horizon"):
+        config_sections(unbuildable)
     record["env"]["rotation_range"] = [0.0, 1.0]
     (src / "config.json").write_text(json.dumps(record))
     line = one_error_line(
