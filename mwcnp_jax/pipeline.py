@@ -939,7 +939,7 @@ def _run_stages(
         cnp_model, cnp_history = cnp_stage(cfg.env, cfg.norml, cfg.cnp, out, seeds, mesh, progress)
         seconds["cnp_train"] = time.perf_counter() - start
     start = time.perf_counter()
-    store = out / "evaluation"
+    store, identity = out / "evaluation", _evaluation_identity(cfg)
     evaluations = evaluate_stage(
         cfg.env,
         cfg.norml,
@@ -952,10 +952,10 @@ def _run_stages(
         mesh,
         keep_rollouts=report.needs_rollouts(spec.figures),
         store=store,
-        identity=_evaluation_identity(cfg),
+        identity=identity,
     )
     seconds["evaluate"] = time.perf_counter() - start
-    batches_computed = stored_batches_computed(store, _evaluation_identity(cfg))
+    batches_computed = stored_batches_computed(store, identity)
     seconds["evaluate_batches"] = sum(c["seconds"] for c in batches_computed)  # across resumes
     start = time.perf_counter()
     record = report.results_record(cfg.env, spec, evaluations, cnp_history, meta_history)

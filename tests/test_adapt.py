@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 from flax import struct
 
-from mwcnp_jax import report
+from mwcnp_jax import provenance, report
 from mwcnp_jax.adapt import METHODS, EvalConfig, Evaluator, _pad_rollouts
 from mwcnp_jax.checkpoint import read_checkpoint_meta, save_checkpoint
 from mwcnp_jax.cnp import CNP, CNPConfig, Normalizer
@@ -224,8 +224,8 @@ def test_an_evaluation_resumes_from_the_batches_it_stored(tmp_path):
     names = sorted(path.name for path in tmp_path.iterdir())
     assert names == [f"{s}_tasks_{t}.ckpt" for s in ("two", "whole") for t in ("0-1", "2-2")]
     computed = stored_batches_computed(tmp_path, {"run": 1})
-    assert len(computed) == 4 and all(c["seconds"] > 0 and c["device"] for c in computed)
-    assert {c["git"] == computed[0]["git"] for c in computed} == {True}
+    here = {"git": provenance.git_commit(), "device": jax.devices()[0].device_kind}
+    assert len(computed) == 4 and all(c.pop("seconds") > 0 and c == here for c in computed)
     assert stored_batches_computed(tmp_path, {"run": 2}) == []
 
     def mark(name, first, last, meta_change=None):  # a batch whose returns tell it was loaded

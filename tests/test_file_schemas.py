@@ -174,17 +174,20 @@ def test_a_reused_run_config_with_a_field_this_version_lacks_is_refused(capsys, 
     src = _resumable_folder(tmp_path / "src")
     record = json.loads((src / "config.json").read_text())
     assert config_sections({**record, "env": {**record["env"], "obs_dim": 2}})["env"].obs_dim == 2
-    # The fields are checked without building the config: a run trained with an engine this
-    # machine lacks (Walker on Warp, evaluated on native MuJoCo) is still reusable.
+    # The fields are checked without building the saved config: a run trained with an engine
+    # this machine lacks (Walker on Warp, evaluated on native MuJoCo) is still reusable. A saved
+    # env that cannot be built here gets as far as the comparison of training configs.
     unbuildable = {**record, "env": {**record["env"], "horizon": -1}}
     check_record_fields(unbuildable)
     with pytest.raises(ValueError, match="horizon"):
         config_sections(unbuildable)
+    (src / "config.json").write_text(json.dumps(unbuildable))
+    reuse = [*QUICK, "--out", str(tmp_path / "run"), "--reuse-training-from", str(src)]
+    line = one_error_line(capsys, point.main, reuse)
+    assert "was trained with another config (env.horizon differ)" in line, line
     record["env"]["rotation_range"] = [0.0, 1.0]
     (src / "config.json").write_text(json.dumps(record))
-    line = one_error_line(
-        capsys, point.main, [*QUICK, "--out", str(tmp_path / "run"), "--reuse-training-from", str(src)]
-    )
+    line = one_error_line(capsys, point.main, reuse)
     assert "PointEnv has no field 'rotation_range'" in line, line
     assert not (tmp_path / "run").exists()
 
