@@ -717,18 +717,19 @@ def _without_computed(meta: dict) -> dict:
     return {k: v for k, v in meta.items() if k != "computed"}
 
 
-def stored_batches_computed(store: Path, identity: dict) -> list[dict]:
+def stored_batches_computed(store: Path, identity: dict, models: str) -> list[dict]:
     """The ``"computed"`` records (git state, device, seconds) of the evaluation batches in
-    ``store`` that were computed for ``identity`` (:func:`batch_identity`), in file-name order;
-    batches saved before these were recorded are left out. A resumed evaluation's batches may
-    come from several processes, commits or machines."""
+    ``store`` that were computed for ``identity`` with the models of digest ``models``
+    (:func:`batch_identity`, :func:`models_digest`), in file-name order; batches saved before
+    these were recorded are left out. A resumed evaluation's batches may come from several
+    processes, commits or machines."""
     computed = []
     for path in sorted(store.glob("*.ckpt")):
         try:
             meta = read_checkpoint_meta(path)
         except FileFormatError:
             continue
-        if meta.get("identity") == identity and "computed" in meta:
+        if meta.get("identity") == identity and meta.get("models") == models and "computed" in meta:
             computed.append(meta["computed"])
     return computed
 
@@ -955,7 +956,7 @@ def _run_stages(
         identity=identity,
     )
     seconds["evaluate"] = time.perf_counter() - start
-    batches_computed = stored_batches_computed(store, identity)
+    batches_computed = stored_batches_computed(store, identity, models_digest(meta_params, cnp_model))
     seconds["evaluate_batches"] = sum(c["seconds"] for c in batches_computed)  # across resumes
     start = time.perf_counter()
     record = report.results_record(cfg.env, spec, evaluations, cnp_history, meta_history)

@@ -23,6 +23,7 @@ from mwcnp_jax.pipeline import (
     PhysicsDivergedError,
     check_physics,
     evaluate_stage,
+    models_digest,
     stored_batches_computed,
     task_batches,
 )
@@ -181,15 +182,19 @@ SETTINGS = (Setting("whole"), Setting("two", 2))
 SPEC = ExperimentSpec(metric="post_update_return", settings=SETTINGS, paper={}, figures=())
 
 
+def line_models():
+    """``(config, meta-parameters, CNP model)`` of one training seed (a leading seed axis)."""
+    cfg, params, model, _, _ = setup()
+    stack = lambda tree: jax.tree_util.tree_map(lambda x: x[None], tree)
+    return cfg, stack(params), stack(model)
+
+
 def evaluate_line(per_batch: int, **kwargs):
     """``evaluate_stage`` of one training seed on :class:`DivergingLineEnv` (``kwargs``: its
     ``keep_rollouts``, ``store`` and ``identity``)."""
-    cfg, params, model, _, _ = setup()
-    stack = lambda tree: jax.tree_util.tree_map(lambda x: x[None], tree)
+    cfg, params, model = line_models()
     eval_cfg = dataclasses.replace(EVAL, tasks_per_batch=per_batch)
-    return evaluate_stage(
-        DivergingLineEnv(), cfg, CNP_CFG, eval_cfg, stack(params), stack(model), SETTINGS, (0,), **kwargs
-    )
+    return evaluate_stage(DivergingLineEnv(), cfg, CNP_CFG, eval_cfg, params, model, SETTINGS, (0,), **kwargs)
 
 
 @functools.cache
@@ -223,10 +228,12 @@ def test_an_evaluation_resumes_from_the_batches_it_stored(tmp_path):
     assert_trees_close(stored, whole)  # storing changes nothing
     names = sorted(path.name for path in tmp_path.iterdir())
     assert names == [f"{s}_tasks_{t}.ckpt" for s in ("two", "whole") for t in ("0-1", "2-2")]
-    computed = stored_batches_computed(tmp_path, {"run": 1})
+    models = models_digest(*line_models()[1:])
+    computed = stored_batches_computed(tmp_path, {"run": 1}, models)
     here = {"git": provenance.git_commit(), "device": jax.devices()[0].device_kind}
     assert len(computed) == 4 and all(c.pop("seconds") > 0 and c == here for c in computed)
-    assert stored_batches_computed(tmp_path, {"run": 2}) == []
+    assert stored_batches_computed(tmp_path, {"run": 2}, models) == []
+    assert stored_batches_computed(tmp_path, {"run": 1}, "other models") == []
 
     def mark(name, first, last, meta_change=None):  # a batch whose returns tell it was loaded
         part = jax.tree_util.tree_map(lambda x: x[:, first : last + 1], whole[name])
@@ -247,7 +254,7 @@ def test_an_evaluation_resumes_from_the_batches_it_stored(tmp_path):
             resumed["whole"].returns[method][:, :2], whole["whole"].returns[method][:, :2]
         )
     assert_trees_close(resumed["two"], whole["two"])  # the unreadable batch is computed again
-    computed = stored_batches_computed(tmp_path, {"run": 1})
+    computed = stored_batches_computed(tmp_path, {"run": 1}, models)
     assert len(computed) == 4 and computed.count(elsewhere) == 1
 
     summary = evaluate_line(2, keep_rollouts=False)
