@@ -174,10 +174,12 @@ def _reuse_run_folder(out: Path, cfg: ExperimentConfig, overwrite: bool) -> bool
     settings_changed = False
     if resuming:
         saved = read_config_record(config_path, cfg)
-        if _training_fields(saved) != _training_fields(record):
+        # its checkpoints continue only where everything trained is the same, the engine included
+        differing = training_differences(_training_fields(saved), _training_fields(record), may_differ=())
+        if differing:
             raise RunFolderError(
-                f"output folder {out} holds a partial run with another config; use another "
-                "--out or pass --overwrite"
+                f"output folder {out} holds a partial run with another config ({', '.join(differing)} "
+                "differ); use another --out or pass --overwrite"
             )
         # a partial run may resume with other evaluation or logging settings (a smaller
         # eval.tasks_per_batch where the evaluation ran out of memory); evaluation batches it
@@ -791,10 +793,12 @@ def _finished_checkpoint(path: Path, template, n_chunks: int, stage: str):
     return state, meta
 
 
-def training_differences(saved: dict, wanted: dict) -> list[str]:
-    """The fields of two flattened training records (:func:`_training_fields`) that differ in
-    what is trained, sorted: every one of ``wanted``'s but the physics engine (``ENGINE_FIELDS``)."""
-    return sorted(k for k in wanted if saved.get(k) != wanted[k] and k not in ENGINE_FIELDS)
+def training_differences(saved: dict, wanted: dict, may_differ: tuple[str, ...] = ENGINE_FIELDS) -> list[str]:
+    """The fields of two flattened training records (:func:`_training_fields`) that differ,
+    sorted: every field either record has but those in ``may_differ`` (by default the physics
+    engine, ``ENGINE_FIELDS``, which steps the same physics)."""
+    keys = saved.keys() | wanted.keys()
+    return sorted(k for k in keys if saved.get(k) != wanted.get(k) and k not in may_differ)
 
 
 def load_trained(src: Path, cfg: ExperimentConfig, seeds: tuple[int, ...]):
@@ -811,8 +815,8 @@ def load_trained(src: Path, cfg: ExperimentConfig, seeds: tuple[int, ...]):
     saved = _training_fields(saved_record)
     wanted = _training_fields(config_record(cfg))
     # a field the saved run did not record yet ran with that field's default; keys only the saved
-    # record has are facts older versions wrote as settings (env.obs_dim)
-    saved.update({k: _field_default(cfg, k) for k in wanted.keys() - saved.keys()})
+    # record has are facts older versions wrote as settings (env.obs_dim, checked above)
+    saved = {k: saved[k] if k in saved else _field_default(cfg, k) for k in wanted}
     differing = training_differences(saved, wanted)
     if differing:
         raise RunFolderError(

@@ -430,6 +430,9 @@ def test_evaluation_only_run_may_change_the_physics_engine_and_nothing_trained()
     assert training_differences(saved, on_native) == []
     retrained = {**on_native, "env.horizon": 200, "seed": 1}
     assert training_differences(saved, retrained) == ["env.horizon", "seed"]
+    # resuming a partial run: its chunks continue only on the engine that trained them
+    assert training_differences(saved, on_native, may_differ=()) == ["env.backend", "env.warp_max_worlds"]
+    assert training_differences(saved, {k: v for k, v in saved.items() if k != "seed"}) == ["seed"]
 
 
 def test_evaluation_only_run_accepts_a_run_recorded_before_a_field_existed(finished_run, tmp_path):

@@ -99,7 +99,7 @@ def test_partial_run_with_other_config_is_refused(capsys, tmp_path):
     other["seed"] = 99
     (out / "config.json").write_text(json.dumps(other))
     code, err = run_cli(capsys, point.main, [*QUICK, "--out", str(out)])
-    assert code == 1 and "partial run with another config" in err[-1]
+    assert code == 1 and "partial run with another config (seed differ)" in err[-1]
     assert json.loads((out / "config.json").read_text())["seed"] == 99
 
 
