@@ -45,8 +45,9 @@ def test_advantage_gradient_is_second_order_and_matches_finite_differences(point
     nets = make_networks(point_env, tiny_norml)
     with jax.enable_x64(True):
         params, inner, outer = _to64(batches)
-        loss = lambda p: outer_loss(nets, tiny_norml, p, inner, outer, point_env.horizon)
-        grads = jax.grad(loss)(params)
+        # jitted whole: run op by op, the second-order gradient compiles hundreds of small programs
+        loss = jax.jit(lambda p: outer_loss(nets, tiny_norml, p, inner, outer, point_env.horizon))
+        grads = jax.jit(jax.grad(loss))(params)
         flat_grad = jnp.concatenate([g.ravel() for g in jax.tree_util.tree_leaves(grads.advantage)])
         assert float(jnp.linalg.norm(flat_grad)) > 1e-6
         direction = jax.tree_util.tree_map(
@@ -72,7 +73,7 @@ def test_learned_inner_lr_and_offset_receive_gradients(point_env, batches):
     trainer = MetaTrainer(point_env, cfg)
     params = trainer.init(jax.random.PRNGKey(0)).params
     _, inner, outer = batches
-    grads = jax.grad(lambda p: outer_loss(nets, cfg, p, inner, outer, point_env.horizon))(params)
+    grads = jax.jit(jax.grad(lambda p: outer_loss(nets, cfg, p, inner, outer, point_env.horizon)))(params)
     norm = lambda tree: float(sum(jnp.sum(g**2) for g in jax.tree_util.tree_leaves(tree)))
     assert norm(grads.inner_lr) > 0 and norm(grads.offset) > 0 and norm(grads.advantage) > 0
 
@@ -89,7 +90,8 @@ def test_linear_baseline_fits_a_linear_function_of_its_features():
     returns = 3.0 * obs[..., 0] - obs[..., 1] + 0.5
     mask = jnp.ones((6, 10), bool)
     time = jnp.broadcast_to(jnp.arange(10), (6, 10))
-    np.testing.assert_allclose(linear_baseline(obs, time, returns, mask, 10, 1e-5), returns, atol=1e-3)
+    fitted = jax.jit(linear_baseline, static_argnums=4)(obs, time, returns, mask, 10, 1e-5)
+    np.testing.assert_allclose(fitted, returns, atol=1e-3)
 
 
 def test_linear_baseline_fits_when_an_observation_component_is_constant():
@@ -106,8 +108,8 @@ def test_linear_baseline_fits_when_an_observation_component_is_constant():
     time = jnp.broadcast_to(jnp.arange(500), (25, 500))
     returns = 20.0 + 5.0 * obs[..., 0] - 3.0 * obs[..., 2] ** 2 + jax.random.normal(key_noise, (25, 500))
     mask = jnp.ones((25, 500), bool)
-    got = np.asarray(linear_baseline(obs, time, returns, mask, 500, 1e-5))
-    x = np.asarray(baseline_features(obs, time, 500), np.float64).reshape(-1, 16)
+    got = np.asarray(jax.jit(linear_baseline, static_argnums=4)(obs, time, returns, mask, 500, 1e-5))
+    x = np.asarray(jax.jit(baseline_features, static_argnums=2)(obs, time, 500), np.float64).reshape(-1, 16)
     y = np.asarray(returns, np.float64).reshape(-1)
     want = x @ np.linalg.solve(x.T @ x + 1e-5 * np.eye(16), x.T @ y)
     np.testing.assert_allclose(got.reshape(-1), want, atol=2e-2)
@@ -205,7 +207,7 @@ def test_offset_lr_scale_scales_only_the_offsets_steps(batches):
     steps = {}
     for scale in (1.0, 0.1):
         optimizer = make_optimizer(NormlConfig(offset_lr_scale=scale, max_grad_norm=1.0))
-        steps[scale], _ = optimizer.update(grads, optimizer.init(params), params)
+        steps[scale], _ = jax.jit(optimizer.update)(grads, optimizer.init(params), params)
     for name in ("policy", "advantage", "inner_lr", "offset"):
         want = 0.1 if name == "offset" else 1.0
         for full, scaled in zip(
