@@ -90,11 +90,16 @@ def test_maml_steps_on_the_real_advantage_and_norml_never_reads_rewards(point_en
             if not cfg.learn_inner_lr
             else tree_map(lambda p: jnp.full_like(p, 0.05), params.policy)
         )
-        parts = inner_step(nets, cfg, params.replace(inner_lr=lr), batch, point_env.horizon)
-        parts_scaled = inner_step(nets, cfg, params.replace(inner_lr=lr), scaled, point_env.horizon)
+        step = jax.jit(lambda p, b, nets=nets, cfg=cfg: inner_step(nets, cfg, p, b, point_env.horizon))
+        parts, parts_scaled = (
+            step(params.replace(inner_lr=lr), batch),
+            step(params.replace(inner_lr=lr), scaled),
+        )
         if cfg.variant == "maml":
             np.testing.assert_allclose(
-                parts.weights, real_advantages(batch, cfg, point_env.horizon), rtol=1e-6
+                parts.weights,
+                jax.jit(real_advantages, static_argnums=(1, 2))(batch, cfg, point_env.horizon),
+                rtol=1e-6,
             )
             # the advantage, and with it the step, is linear in the rewards
             for a, b in zip(leaves(parts_scaled.step), leaves(parts.step), strict=True):

@@ -127,13 +127,14 @@ def test_advantages_of_a_window_equal_those_of_its_episodes_as_rows():
     rows = jax.vmap(lambda k: window_rollout(ENV, CountdownParams(jnp.int32(3)), ACT, k))(
         jax.random.split(jax.random.PRNGKey(0), 2)
     )
-    window = real_advantages(rows, cfg, ENV.horizon)
+    advantages = jax.jit(lambda batch: real_advantages(batch, cfg, ENV.horizon))
+    window = advantages(rows)
     one = jax.tree_util.tree_map(lambda x: x[0], rows)
     episodes, starts, ends = split_into_episodes(one)
     both = jax.tree_util.tree_map(
         lambda a, b: jnp.concatenate([a, b]), episodes, episodes
     )  # rows 0 and 1 are alike
-    per_episode = real_advantages(both, cfg, ENV.horizon)
+    per_episode = advantages(both)
     for i, (start, end) in enumerate(zip(starts, ends, strict=True)):
         np.testing.assert_allclose(window[0, start:end], per_episode[i, : end - start], rtol=1e-4, atol=1e-4)
     assert float(window[0, 9]) == 0.0  # the unfinished episode
