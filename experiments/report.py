@@ -5,7 +5,8 @@ figure of the run's experiment that the record holds the data of into ``RUN/figu
 rollouts (the point trajectories) need the evaluation and are left as they are. Then prints the
 run's paired differences, recomputed from the stored per-task results with this version's pairs
 (``mwcnp_jax.report.paired_rows``: the methods' comparisons and how much of the adaptation comes
-from data), so a run recorded before a pair was added shows it too.
+from data), so a run recorded before a pair was added shows it too. With ``--table`` it also
+rewrites ``RUN/results.md`` with them (``results.json`` is left as the run wrote it).
 """
 
 from __future__ import annotations
@@ -16,7 +17,7 @@ from collections.abc import Sequence
 from pathlib import Path
 
 from experiments.cli import default_prng, fail
-from mwcnp_jax.io import FileFormatError, read_json
+from mwcnp_jax.io import FileFormatError, atomic_write_text, read_json
 from mwcnp_jax.runs import env_from_record
 
 
@@ -46,19 +47,48 @@ def redraw(run: Path) -> tuple[list[str], list[str]]:
     return drawn, [line for line in report.paired_lines(report.paired_rows(record)) if line]
 
 
+def rewrite_table(run: Path) -> Path:
+    """Rewrite ``run/results.md`` from its ``results.json`` with this version's paired rows, and
+    say so at its end (the commit that rewrote it) -> the path written."""
+    from mwcnp_jax import provenance, report
+
+    config = read_json(run / "config.json", "run config")
+    record = read_json(run / "results.json", "results")
+    spec = experiment_spec(env_from_record(config["env"]).name)
+    table = report.markdown_table({**record, "paired": report.paired_rows(record)}, spec)
+    git = provenance.git_commit()
+    by = (
+        "an unknown version"
+        if git is None
+        else f"commit {git['commit'][:7]}{' (dirty)' if git['dirty'] else ''}"
+    )
+    note = f"Table rewritten from results.json by `python -m experiments.report --table` at {by}."
+    path = run / "results.md"
+    atomic_write_text(path, f"{table.rstrip()}\n\n{note}\n")
+    return path
+
+
 def main(argv: Sequence[str] | None = None) -> None:
     parser = argparse.ArgumentParser(
         prog="python -m experiments.report", description=__doc__.split("\n\n")[1]
     )
     parser.add_argument("runs", type=Path, nargs="+", metavar="RUN", help="a finished run folder")
+    parser.add_argument(
+        "--table",
+        action="store_true",
+        help="also rewrite RUN/results.md with the recomputed paired differences",
+    )
     args = parser.parse_args(argv)
     for run in args.runs:
         try:
             drawn, paired = redraw(run)
+            table = rewrite_table(run) if args.table else None
         except (FileFormatError, ValueError, TypeError) as err:
             fail(f"{run}: {err}")
         print(f"{run / 'figures'}: {', '.join(drawn)}")
         print("\n".join(paired))
+        if table is not None:
+            print(f"wrote {table}")
 
 
 if __name__ == "__main__":

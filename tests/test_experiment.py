@@ -166,6 +166,28 @@ def test_figures_are_redrawn_from_the_stored_results_alone(finished_run, tmp_pat
     assert len(error) == 1 and error[0].startswith("error: ") and "config.json" in error[0]
 
 
+def test_table_of_a_run_recorded_before_a_pair_existed_is_rewritten(finished_run, tmp_path, capsys):
+    """``--table``: a run whose record lacks the data pairs gets them in ``results.md`` (the
+    table the run itself would write today, and a line saying it was rewritten)."""
+    from experiments.report import main as report_main
+
+    copy = tmp_path / "older"
+    copy.mkdir()
+    (copy / "config.json").write_bytes((finished_run / "config.json").read_bytes())
+    record = json.loads((finished_run / "results.json").read_text())
+    older = {**record, "paired": [p for p in record["paired"] if p["b"] not in ("PRE", "OFFSET")]}
+    assert len(older["paired"]) < len(record["paired"])
+    (copy / "results.json").write_text(json.dumps(older))
+    (copy / "results.md").write_text("the table as an older version wrote it\n")
+    report_main([str(copy), "--table"])
+    assert f"wrote {copy / 'results.md'}" in capsys.readouterr().out
+    table, note = (copy / "results.md").read_text().rsplit("\n\n", 1)
+    assert table + "\n" == (finished_run / "results.md").read_text()
+    assert "From data (" in table
+    assert note.startswith("Table rewritten from results.json by `python -m experiments.report --table` at ")
+    assert json.loads((copy / "results.json").read_text()) == older  # the record is left as written
+
+
 def test_figures_are_redrawn_against_the_tasks_the_run_drew(tmp_path, monkeypatch):
     """A Walker's task set is drawn from ``PRNGKey(task_seed)``, so it depends on the run's PRNG
     (``rbg`` here, not the process's ``threefry``): the redraw rebuilds the tasks under it."""
