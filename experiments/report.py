@@ -47,22 +47,27 @@ def redraw(run: Path) -> tuple[list[str], list[str]]:
     return drawn, [line for line in report.paired_lines(report.paired_rows(record)) if line]
 
 
-def rewrite_table(run: Path) -> Path:
+def this_version() -> str:
+    """The checkout's commit as a table's note names it ("commit abc1234", "(dirty)" where tracked
+    files differ from it): taken before any table is rewritten, since the rewrites dirty it."""
+    from mwcnp_jax import provenance
+
+    git = provenance.git_commit()
+    if git is None:
+        return "an unknown version"
+    return f"commit {git['commit'][:7]}{' (dirty)' if git['dirty'] else ''}"
+
+
+def rewrite_table(run: Path, version: str) -> Path:
     """Rewrite ``run/results.md`` from its ``results.json`` with this version's paired rows, and
-    say so at its end (the commit that rewrote it) -> the path written."""
-    from mwcnp_jax import provenance, report
+    say so at its end (``version``: :func:`this_version`) -> the path written."""
+    from mwcnp_jax import report
 
     config = read_json(run / "config.json", "run config")
     record = read_json(run / "results.json", "results")
     spec = experiment_spec(env_from_record(config["env"]).name)
     table = report.markdown_table({**record, "paired": report.paired_rows(record)}, spec)
-    git = provenance.git_commit()
-    by = (
-        "an unknown version"
-        if git is None
-        else f"commit {git['commit'][:7]}{' (dirty)' if git['dirty'] else ''}"
-    )
-    note = f"Table rewritten from results.json by `python -m experiments.report --table` at {by}."
+    note = f"Table rewritten from results.json by `python -m experiments.report --table` at {version}."
     path = run / "results.md"
     atomic_write_text(path, f"{table.rstrip()}\n\n{note}\n")
     return path
@@ -79,10 +84,11 @@ def main(argv: Sequence[str] | None = None) -> None:
         help="also rewrite RUN/results.md with the recomputed paired differences",
     )
     args = parser.parse_args(argv)
+    version = this_version() if args.table else ""
     for run in args.runs:
         try:
             drawn, paired = redraw(run)
-            table = rewrite_table(run) if args.table else None
+            table = rewrite_table(run, version) if args.table else None
         except (FileFormatError, ValueError, TypeError) as err:
             fail(f"{run}: {err}")
         print(f"{run / 'figures'}: {', '.join(drawn)}")
