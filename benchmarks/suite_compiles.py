@@ -80,7 +80,7 @@ def by_file(tests: dict) -> dict[str, dict]:
     """Per-test records summed per test file."""
     files: dict[str, collections.Counter] = collections.defaultdict(collections.Counter)
     for test, record in tests.items():
-        files[test.split("::")[0]].update({k: v for k, v in record.items()})
+        files[test.split("::")[0]].update(record)
     return {name: dict(counter) for name, counter in files.items()}
 
 

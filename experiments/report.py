@@ -17,6 +17,7 @@ from collections.abc import Sequence
 from pathlib import Path
 
 from experiments.cli import default_prng, fail
+from mwcnp_jax.envs.base import Environment
 from mwcnp_jax.io import FileFormatError, atomic_write_text, read_json
 from mwcnp_jax.runs import env_from_record
 
@@ -31,20 +32,23 @@ def experiment_spec(env_name: str):
         raise ValueError(f"no experiment runs environment {env_name!r}") from None
 
 
-def redraw(run: Path) -> tuple[list[str], list[str]]:
-    """Redraw ``run``'s figures from its ``results.json`` -> (the names of the figures drawn,
-    the lines of its paired differences)."""
-    from mwcnp_jax import report
-
+def read_finished(run: Path) -> tuple[Environment, str, dict]:
+    """The env (as ``load_run`` reads it: fields older versions wrote are left out), the PRNG
+    implementation and the ``results.json`` record of the finished run in ``run``."""
     config = read_json(run / "config.json", "run config")
     record = read_json(run / "results.json", "results")
     finished = {"env", "metric", "rows", "target_task_ids"} <= record.keys()
     if not finished or not {"env", "prng_impl"} <= config.keys():
         raise FileFormatError(f"{run} does not hold a finished run (config.json and results.json)")
-    env = env_from_record(config["env"])  # as load_run reads it: fields older versions wrote are left out
-    with default_prng(config["prng_impl"]):  # the task parameters the figures are drawn against
-        drawn = report.write_figures(env, experiment_spec(env.name), None, record, run / "figures")
-    return drawn, [line for line in report.paired_lines(report.paired_rows(record)) if line]
+    return env_from_record(config["env"]), config["prng_impl"], record
+
+
+def redraw(run: Path, env: Environment, spec, prng_impl: str, record: dict) -> list[str]:
+    """Redraw ``run``'s figures from its ``record`` -> the names of the figures drawn."""
+    from mwcnp_jax import report
+
+    with default_prng(prng_impl):  # the task parameters the figures are drawn against
+        return report.write_figures(env, spec, None, record, run / "figures")
 
 
 def this_version() -> str:
@@ -58,15 +62,13 @@ def this_version() -> str:
     return f"commit {git['commit'][:7]}{' (dirty)' if git['dirty'] else ''}"
 
 
-def rewrite_table(run: Path, version: str) -> Path:
-    """Rewrite ``run/results.md`` from its ``results.json`` with this version's paired rows, and
-    say so at its end (``version``: :func:`this_version`) -> the path written."""
+def rewrite_table(run: Path, spec, record: dict, paired: list[dict], version: str) -> Path:
+    """Rewrite ``run/results.md`` from its ``record`` with ``paired`` (this version's paired rows,
+    ``report.paired_rows``), and say so at its end (``version``: :func:`this_version`)
+    -> the path written."""
     from mwcnp_jax import report
 
-    config = read_json(run / "config.json", "run config")
-    record = read_json(run / "results.json", "results")
-    spec = experiment_spec(env_from_record(config["env"]).name)
-    table = report.markdown_table({**record, "paired": report.paired_rows(record)}, spec)
+    table = report.markdown_table({**record, "paired": paired}, spec)
     note = f"Table rewritten from results.json by `python -m experiments.report --table` at {version}."
     path = run / "results.md"
     atomic_write_text(path, f"{table.rstrip()}\n\n{note}\n")
@@ -84,15 +86,20 @@ def main(argv: Sequence[str] | None = None) -> None:
         help="also rewrite RUN/results.md with the recomputed paired differences",
     )
     args = parser.parse_args(argv)
+    from mwcnp_jax import report
+
     version = this_version() if args.table else ""
     for run in args.runs:
         try:
-            drawn, paired = redraw(run)
-            table = rewrite_table(run, version) if args.table else None
+            env, prng_impl, record = read_finished(run)
+            spec = experiment_spec(env.name)
+            drawn = redraw(run, env, spec, prng_impl, record)
+            paired = report.paired_rows(record)
+            table = rewrite_table(run, spec, record, paired, version) if args.table else None
         except (FileFormatError, ValueError, TypeError) as err:
             fail(f"{run}: {err}")
         print(f"{run / 'figures'}: {', '.join(drawn)}")
-        print("\n".join(paired))
+        print("\n".join(line for line in report.paired_lines(paired) if line))
         if table is not None:
             print(f"wrote {table}")
 

@@ -192,7 +192,7 @@ def test_figures_are_redrawn_against_the_tasks_the_run_drew(tmp_path, monkeypatc
     """A Walker's task set is drawn from ``PRNGKey(task_seed)``, so it depends on the run's PRNG
     (``rbg`` here, not the process's ``threefry``): the redraw rebuilds the tasks under it."""
     from experiments.cli import default_prng
-    from experiments.report import redraw
+    from experiments.report import experiment_spec, read_finished, redraw
     from mwcnp_jax import report
     from mwcnp_jax.envs import make
 
@@ -212,7 +212,9 @@ def test_figures_are_redrawn_against_the_tasks_the_run_drew(tmp_path, monkeypatc
         return []
 
     monkeypatch.setattr(report, "write_figures", spy)
-    redraw(run)
+    saved_env, prng_impl, saved_record = read_finished(run)
+    assert prng_impl == "rbg" and saved_env == env
+    redraw(run, saved_env, experiment_spec(saved_env.name), prng_impl, saved_record)
     with default_prng("rbg"):
         run_tasks = report.task_parameters(env, record)[0]
     assert not np.allclose(run_tasks, report.task_parameters(env, record)[0])  # the PRNG matters

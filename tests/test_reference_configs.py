@@ -1,6 +1,7 @@
 """The reference NoRML configs do what their names say, and run by name from the command line."""
 
 import dataclasses
+import functools
 
 import jax
 import jax.numpy as jnp
@@ -90,10 +91,10 @@ def test_maml_steps_on_the_real_advantage_and_norml_never_reads_rewards(point_en
             if not cfg.learn_inner_lr
             else tree_map(lambda p: jnp.full_like(p, 0.05), params.policy)
         )
-        step = jax.jit(lambda p, b, nets=nets, cfg=cfg: inner_step(nets, cfg, p, b, point_env.horizon))
+        step = jax.jit(functools.partial(inner_step, nets, cfg), static_argnums=2)
         parts, parts_scaled = (
-            step(params.replace(inner_lr=lr), batch),
-            step(params.replace(inner_lr=lr), scaled),
+            step(params.replace(inner_lr=lr), batch, point_env.horizon),
+            step(params.replace(inner_lr=lr), scaled, point_env.horizon),
         )
         if cfg.variant == "maml":
             np.testing.assert_allclose(
