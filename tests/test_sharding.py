@@ -9,7 +9,20 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).parents[1]
-FOUR_DEVICES = dict(os.environ, PYTHONPATH=str(ROOT), XLA_FLAGS="--xla_force_host_platform_device_count=4")
+
+
+def subprocess_env(devices: int, optimised: bool) -> dict[str, str]:
+    """This process's environment with ``devices`` host devices; ``optimised`` drops the flag that
+    turns XLA's LLVM optimisation off for the tests (conftest), so the subprocess compiles as a
+    user's run does."""
+    flags = [
+        f
+        for f in os.environ.get("XLA_FLAGS", "").split()
+        if "device_count" not in f and not (optimised and "optimization_level" in f)
+    ]
+    flags.append(f"--xla_force_host_platform_device_count={devices}")
+    return dict(os.environ, PYTHONPATH=str(ROOT), XLA_FLAGS=" ".join(flags))
+
 
 SHARDED_STEP = r"""
 import dataclasses, json
@@ -62,7 +75,7 @@ def test_task_axis_is_sharded_and_matches_one_device():
         capture_output=True,
         text=True,
         cwd=ROOT,
-        env=FOUR_DEVICES,
+        env=subprocess_env(4, optimised=False),
         timeout=600,
     )
     assert result.returncode == 0, result.stderr[-3000:]
@@ -103,11 +116,12 @@ TINY = [
 def test_two_seed_quick_run_on_four_devices_matches_one(tmp_path):
     """Same results within float tolerance: NoRML metrics to 1e-3 relative, every method's mean
     to 1% (the CNP's sampled rollouts amplify the last bits of a re-ordered reduction); two
-    seeds trained together, each with its own dataset, aggregated with a confidence interval."""
-    env_one = dict(os.environ, PYTHONPATH=str(ROOT))
-    env_one.pop("XLA_FLAGS", None)
+    seeds trained together, each with its own dataset, aggregated with a confidence interval.
+    Both runs compile with XLA's optimisations on: 20 iterations of training amplify a re-ordered
+    sum further, and the tolerances were set at that level."""
     runs = {}
-    for name, env in (("one", env_one), ("four", FOUR_DEVICES)):
+    for name, devices in (("one", 1), ("four", 4)):
+        env = subprocess_env(devices, optimised=True)
         out = tmp_path / name
         result = subprocess.run(
             [sys.executable, "-m", "experiments.point", *TINY, "--out", str(out)],

@@ -256,7 +256,7 @@ def test_nominal_model_first_built_under_pmap_works_with_another_mesh():
     env = dict(
         os.environ,
         PYTHONPATH=str(Path(__file__).resolve().parents[1]),
-        XLA_FLAGS="--xla_force_host_platform_device_count=2",
+        XLA_FLAGS=f"{os.environ.get('XLA_FLAGS', '')} --xla_force_host_platform_device_count=2".strip(),
     )
     result = subprocess.run(
         [sys.executable, "-c", NOMINAL_UNDER_PMAP], capture_output=True, text=True, env=env, timeout=300
