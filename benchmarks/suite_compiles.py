@@ -106,6 +106,8 @@ def run(quick: bool, out: Path, pytest_args: list[str] | None = None) -> dict:
             "benchmarks.suite_compiles",
             "-p",
             "no:cacheprovider",
+            "-n",  # in this process, where the plugin listens (no xdist workers)
+            "0",
         ]
         start = time.perf_counter()
         result = subprocess.run(command, cwd=ROOT, env=env, capture_output=True, text=True)
