@@ -1,27 +1,14 @@
 """Sharding over 4 simulated CPU devices (each check in a subprocess that sets XLA_FLAGS)."""
 
 import json
-import os
 import subprocess
 import sys
 from pathlib import Path
 
 import pytest
+from subprocess_env import subprocess_env
 
 ROOT = Path(__file__).parents[1]
-
-
-def subprocess_env(devices: int, optimised: bool) -> dict[str, str]:
-    """This process's environment with ``devices`` host devices; ``optimised`` drops the flag that
-    turns XLA's LLVM optimisation off for the tests (conftest), so the subprocess compiles as a
-    user's run does."""
-    flags = [
-        f
-        for f in os.environ.get("XLA_FLAGS", "").split()
-        if "device_count" not in f and not (optimised and "optimization_level" in f)
-    ]
-    flags.append(f"--xla_force_host_platform_device_count={devices}")
-    return dict(os.environ, PYTHONPATH=str(ROOT), XLA_FLAGS=" ".join(flags))
 
 
 SHARDED_STEP = r"""

@@ -18,7 +18,6 @@ from __future__ import annotations
 
 import ast
 import itertools
-import os
 import subprocess
 import sys
 from pathlib import Path
@@ -28,6 +27,7 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 import pytest
+from subprocess_env import subprocess_env
 from walker_helpers import (
     CONVERGED_SOLVER,
     CONVERGED_TOL,
@@ -253,11 +253,7 @@ print(jax.jit(lambda x: model.opt.timestep * x + model.stat.meanmass)(x))
 
 
 def test_nominal_model_first_built_under_pmap_works_with_another_mesh():
-    env = dict(
-        os.environ,
-        PYTHONPATH=str(Path(__file__).resolve().parents[1]),
-        XLA_FLAGS=f"{os.environ.get('XLA_FLAGS', '')} --xla_force_host_platform_device_count=2".strip(),
-    )
+    env = subprocess_env(2)
     result = subprocess.run(
         [sys.executable, "-c", NOMINAL_UNDER_PMAP], capture_output=True, text=True, env=env, timeout=300
     )
