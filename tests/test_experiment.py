@@ -6,7 +6,6 @@ the same ``main`` in-process.
 """
 
 import json
-import os
 import signal
 import subprocess
 import sys
@@ -16,6 +15,7 @@ from pathlib import Path
 import jax
 import numpy as np
 import pytest
+from subprocess_env import subprocess_env
 
 from experiments import point
 
@@ -49,7 +49,7 @@ def run_in_process(capsys, argv) -> tuple[int, str]:
 
 
 def run_point(args, **kwargs):
-    env = dict(os.environ, PYTHONPATH=str(ROOT))
+    env = subprocess_env()
     return subprocess.run(
         [sys.executable, "-m", "experiments.point", *args],
         capture_output=True,
@@ -233,7 +233,7 @@ def test_finished_run_is_refused_without_overwrite(finished_run):
 @pytest.mark.slow
 def test_killed_run_resumes_to_the_same_results(finished_run, tmp_path):
     out = tmp_path / "killed"
-    env = dict(os.environ, PYTHONPATH=str(ROOT))
+    env = subprocess_env()
     proc = subprocess.Popen(
         [sys.executable, "-m", "experiments.point", *TINY, "--out", str(out)],
         cwd=ROOT,
@@ -377,7 +377,7 @@ def test_bad_input_ends_the_process_with_one_line_error(tmp_path):
     ],
 )
 def test_other_quick_presets_run_on_the_cpu(tmp_path, experiment, args, settings):
-    env = dict(os.environ, PYTHONPATH=str(ROOT))
+    env = subprocess_env()
     result = subprocess.run(
         [
             sys.executable,

@@ -1,12 +1,12 @@
 """The Walker video: positions from observations, and offscreen frames written as a GIF."""
 
-import os
 import subprocess
 import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
+from subprocess_env import subprocess_env
 
 from experiments.render import observed_qpos
 
@@ -54,7 +54,7 @@ print("STILL", float(np.abs(pixels[0][:, 96:].astype(int) - pixels[-1][:, 96:]).
 
 
 def test_offscreen_frames_of_three_rollouts_become_a_gif(tmp_path):
-    env = dict(os.environ, PYTHONPATH=str(ROOT))
+    env = subprocess_env()
     env.setdefault("MUJOCO_GL", "egl")
     result = subprocess.run(
         [sys.executable, "-c", FRAMES_SCRIPT, str(tmp_path / "clip.gif")],
@@ -78,7 +78,7 @@ def test_offscreen_frames_of_three_rollouts_become_a_gif(tmp_path):
 
 
 def test_render_refuses_a_folder_without_a_finished_run(tmp_path):
-    env = dict(os.environ, PYTHONPATH=str(ROOT))
+    env = subprocess_env()
     result = subprocess.run(
         [sys.executable, "-m", "experiments.render", str(tmp_path / "none")],
         cwd=ROOT,

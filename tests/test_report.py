@@ -1,13 +1,13 @@
 """Paired differences in the results record, and the two-run comparison's command line."""
 
 import json
-import os
 import subprocess
 import sys
 from pathlib import Path
 
 import numpy as np
 from scipy import stats
+from subprocess_env import subprocess_env
 
 from mwcnp_jax.report import paired_difference, paired_lines, paired_rows
 
@@ -91,7 +91,7 @@ def _write_run(folder: Path, mwcnp: list[float], task_ids=(0, 1, 2)) -> Path:
 
 
 def _compare(*runs):
-    env = dict(os.environ, PYTHONPATH=str(ROOT))
+    env = subprocess_env()
     return subprocess.run(
         [sys.executable, "-m", "experiments.compare", *map(str, runs)],
         capture_output=True,

@@ -9,6 +9,7 @@ import sys
 from pathlib import Path
 
 import pytest
+from subprocess_env import subprocess_env
 from tqdm import tqdm
 
 from experiments import point
@@ -151,7 +152,7 @@ def test_an_empty_or_ambiguous_output_path_is_refused(capsys, tmp_path, monkeypa
 @pytest.mark.parametrize("platforms", ["tpu", "nosuchplatform"])
 def test_a_missing_or_unknown_accelerator_writes_nothing(tmp_path, platforms):
     out = tmp_path / "run"
-    env = dict(os.environ, PYTHONPATH=str(ROOT), JAX_PLATFORMS=platforms)
+    env = subprocess_env(JAX_PLATFORMS=platforms)
     result = subprocess.run(
         [sys.executable, "-m", "experiments.point", *TINY, "--out", str(out)],
         capture_output=True,
