@@ -65,6 +65,18 @@ def read_checkpoint_meta(path) -> dict:
     return _read_record(Path(path))["meta"]
 
 
+def read_checkpoint_tree(path) -> tuple[dict, dict]:
+    """The tree saved in ``path`` as flax's state dict (nested dicts of numpy arrays), with its
+    metadata: for reading a checkpoint whose model is not at hand -> ``(state dict, meta)``."""
+    path = Path(path)
+    record = _read_record(path)
+    try:
+        tree = serialization.msgpack_restore(record["payload"])
+    except Exception:
+        raise FileFormatError(f"checkpoint {path}: its payload is not a msgpack tree") from None
+    return tree, record["meta"]
+
+
 def load_checkpoint(path, target: Any) -> tuple[Any, dict]:
     """Restore ``path`` into the structure of ``target`` -> ``(tree, meta)``."""
     path = Path(path)

@@ -36,7 +36,7 @@ from tqdm.auto import tqdm
 
 from mwcnp_jax import provenance, report
 from mwcnp_jax.adapt import METHODS, EvalConfig, Evaluator, TaskEvaluation
-from mwcnp_jax.checkpoint import load_checkpoint, read_checkpoint_meta, save_checkpoint
+from mwcnp_jax.checkpoint import load_checkpoint, read_checkpoint_meta, read_checkpoint_tree, save_checkpoint
 from mwcnp_jax.cnp import CNP, CNPConfig, CNPTrainer, Normalizer, fit_normalizer, to_device_dataset
 from mwcnp_jax.config import ExperimentConfig, ExperimentSpec, Setting, Stage
 from mwcnp_jax.data import DatasetWriter, check_meta, load_dataset
@@ -651,7 +651,43 @@ def batch_output_shapes(evaluate, meta_params, cnp_model, keys: jax.Array, size:
 def _evaluation_identity(cfg: ExperimentConfig) -> dict:
     """What, beside the trained models and the batch, decides an evaluation batch's result: the
     run's config record but for its logging-only fields."""
-    return {k: v for k, v in config_record(cfg).items() if k not in LOGGING_ONLY_FIELDS}
+    return _identity_of_record(config_record(cfg))
+
+
+def _identity_of_record(record: dict) -> dict:
+    return {k: v for k, v in record.items() if k not in LOGGING_ONLY_FIELDS}
+
+
+def stored_evaluation(out: Path) -> dict[str, dict]:
+    """What the unfinished evaluation of the run in ``out`` has stored so far: the batches in
+    ``out/evaluation`` computed for the run's ``config.json``, joined in task order
+    -> ``{setting: {"task_ids": [tasks], "returns": {method: [seeds, tasks, eval_seeds]}}}``.
+
+    Raises :class:`FileFormatError` where no batch of this config is stored, or where the batches
+    were computed with more than one set of trained models."""
+    identity = _identity_of_record(read_json(out / "config.json", "run config"))
+    batches: dict[str, list[tuple[list[int], dict]]] = {}
+    models = set()
+    for path in sorted((out / "evaluation").glob("*.ckpt")):
+        tree, meta = read_checkpoint_tree(path)
+        if meta.get("identity") != identity:
+            continue  # computed under an earlier eval config of this run; resuming recomputes it
+        models.add(meta.get("models"))
+        batches.setdefault(meta["setting"], []).append((meta["task_ids"], tree["returns"]))
+    if not batches:
+        raise FileFormatError(f"{out} holds no evaluation batch computed for its config.json")
+    if len(models) > 1:
+        raise FileFormatError(
+            f"{out}: its evaluation batches were computed with {len(models)} sets of trained models"
+        )
+    stored = {}
+    for setting, parts in batches.items():
+        parts.sort(key=lambda part: part[0][0])
+        stored[setting] = {
+            "task_ids": [int(i) for ids, _ in parts for i in ids],
+            "returns": {m: np.concatenate([np.asarray(r[m]) for _, r in parts], axis=1) for m in parts[0][1]},
+        }
+    return stored
 
 
 def models_digest(meta_params, cnp_model) -> str:

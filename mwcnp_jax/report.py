@@ -54,6 +54,14 @@ def merge_seeds(evaluation):
     return jax.tree_util.tree_map(merge, evaluation)
 
 
+def task_values(returns_by_seed, metric: str) -> tuple[np.ndarray, np.ndarray]:
+    """One method's returns ``[train_seeds, tasks, eval_seeds]`` as the reported metric
+    -> ``(cases [tasks, train_seeds * eval_seeds], per training seed's mean [train_seeds])``; a
+    task's value in the tables is the mean of its cases."""
+    values = metric_values(np.asarray(returns_by_seed), metric)
+    return merge_seeds(values), values.mean((1, 2))
+
+
 def mean_ci95(values: np.ndarray) -> list[float] | None:
     """95% Student-t interval of the mean of independent values ``[n]`` (None for one value)."""
     values = np.asarray(values, np.float64)
@@ -122,6 +130,47 @@ def paired_rows(record: dict) -> list[dict]:
     ]
 
 
+def partial_record(stored: dict[str, dict], metric: str) -> dict:
+    """The rows and paired differences of an unfinished evaluation, on the target tasks every
+    setting has stored: ``stored`` as from :func:`mwcnp_jax.pipeline.stored_evaluation` -> a
+    record with the results record's ``metric``, ``target_task_ids``, ``rows`` (``per_task``,
+    ``per_train_seed_mean``) and ``paired``."""
+    task_ids = sorted(set.intersection(*(set(part["task_ids"]) for part in stored.values())))
+    rows = []
+    for setting, part in stored.items():
+        kept = [part["task_ids"].index(i) for i in task_ids]
+        for method in TABLE_METHODS:
+            if method in part["returns"]:
+                values, per_seed = task_values(np.asarray(part["returns"][method])[:, kept], metric)
+                rows.append(
+                    {
+                        "setting": setting,
+                        "method": method,
+                        "per_task": [float(v) for v in values.mean(axis=1)],
+                        "per_train_seed_mean": [float(v) for v in per_seed],
+                    }
+                )
+    record = {"metric": metric, "target_task_ids": task_ids, "rows": rows}
+    record["paired"] = paired_rows(record)
+    return record
+
+
+def on_tasks(record: dict, task_ids: list[int]) -> dict:
+    """``record``'s rows and paired differences on the target tasks ``task_ids`` (a subset of
+    its own). Per-seed means cover all of a record's tasks, so they are dropped where the subset
+    is smaller, and with them the intervals over training seeds."""
+    if task_ids == record["target_task_ids"]:
+        return record
+    kept = [record["target_task_ids"].index(i) for i in task_ids]
+    rows = [
+        {**row, "per_task": [row["per_task"][k] for k in kept], "per_train_seed_mean": None}
+        for row in record["rows"]
+    ]
+    subset = {"metric": record["metric"], "target_task_ids": list(task_ids), "rows": rows}
+    subset["paired"] = paired_rows(subset)
+    return subset
+
+
 def physics_summary(evaluations: dict, meta_history: list | None) -> dict:
     """Diverged physics steps per stage: ``{"meta_train", "evaluation"}`` -> ``{"diverged",
     "steps", "fraction"}`` (``meta_train`` from the chunk rows of ``logs/meta_train.jsonl``; None
@@ -156,9 +205,8 @@ def results_record(env, spec, evaluations: dict, cnp_history: list, meta_history
         pre = np.asarray(evaluation.returns["PRE"])  # [tasks, cases]
         for method in TABLE_METHODS:
             returns = np.asarray(evaluation.returns[method])
-            values = metric_values(returns, spec.metric)
+            values, per_train_seed = task_values(by_seed.returns[method], spec.metric)
             per_task = values.mean(axis=1)
-            per_train_seed = metric_values(np.asarray(by_seed.returns[method]), spec.metric).mean((1, 2))
             diverged, steps = np.asarray(by_seed.physics[method], np.int64).reshape(-1, 2).sum(0)
             rows.append(
                 {

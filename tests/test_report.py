@@ -1,6 +1,7 @@
 """Paired differences in the results record, and the two-run comparison's command line."""
 
 import json
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -9,6 +10,10 @@ import numpy as np
 from scipy import stats
 from subprocess_env import subprocess_env
 
+from experiments.compare import compare
+from experiments.point import SPEC as POINT_SPEC
+from mwcnp_jax.checkpoint import save_checkpoint
+from mwcnp_jax.pipeline import LOGGING_ONLY_FIELDS
 from mwcnp_jax.report import paired_difference, paired_lines, paired_rows
 
 ROOT = Path(__file__).parents[1]
@@ -117,11 +122,80 @@ def test_compare_refuses_runs_on_other_tasks_and_missing_results(tmp_path):
     a = _write_run(tmp_path / "a", [1.0, 2.0, 3.0])
     other = _write_run(tmp_path / "other", [1.0, 2.0, 3.0], task_ids=(5, 6, 7))
     for runs, message in [
-        ((a, other), "other metrics or target tasks"),
+        ((a, other), "no target task in common"),
         ((a, tmp_path / "missing"), "does not exist"),
     ]:
         result = _compare(*runs)
         assert result.returncode == 1 and message in result.stderr and "Traceback" not in result.stderr
+
+
+def _write_unfinished_run(
+    folder: Path, returns: dict[str, np.ndarray], first_task: int, per_batch: int
+) -> Path:
+    """A point run stopped during its evaluation: ``config.json`` and batches of ``per_batch``
+    target tasks from ``first_task`` of the methods' ``returns [seeds, tasks, eval_seeds]``, as
+    ``evaluate_stage`` stores them, and one batch left over from an earlier eval config."""
+    config = {"env": {"name": "point"}, "eval": {"n_seeds": 2}, "diagnostics_every": 10}
+    (folder / "evaluation").mkdir(parents=True)
+    (folder / "config.json").write_text(json.dumps(config))
+    identity = {k: v for k, v in config.items() if k not in LOGGING_ONLY_FIELDS}
+    n_tasks = next(iter(returns.values())).shape[1]
+    for start in range(0, n_tasks, per_batch):
+        ids = list(range(first_task + start, first_task + min(start + per_batch, n_tasks)))
+        part = {m: r[:, start : start + len(ids)] for m, r in returns.items()}
+        meta = {
+            "identity": identity,
+            "setting": "1-rollout",
+            "task_ids": ids,
+            "size": per_batch,
+            "models": "m",
+        }
+        save_checkpoint(folder / "evaluation" / f"1-rollout_tasks_{start}.ckpt", {"returns": part}, meta)
+    stale = {**meta, "identity": {**identity, "eval": {"n_seeds": 1}}, "task_ids": [99]}
+    save_checkpoint(folder / "evaluation" / "1-rollout_tasks_stale.ckpt", {"returns": part}, stale)
+    return folder
+
+
+def test_compare_pairs_an_unfinished_evaluation_on_the_tasks_it_stored(tmp_path):
+    """Tasks 1-4 stored in two batches (per task: the mean over seeds and evaluation seeds, as the
+    loss, point's metric) against a finished run of tasks 0-4; the stale batch is left out."""
+    rng = np.random.default_rng(0)
+    returns = {m: rng.normal(size=(2, 4, 3)).astype(np.float32) for m in ("MWCNP", "NORML-1", "PRE")}
+    b = _write_unfinished_run(tmp_path / "b", returns, first_task=1, per_batch=2)
+    loss = {m: -r.mean((0, 2)) for m, r in returns.items()}
+    rows = [{"setting": "1-rollout", "method": m, "per_task": [0.0, *map(float, v)]} for m, v in loss.items()]
+    a = tmp_path / "a"
+    a.mkdir()
+    record = {"metric": POINT_SPEC.metric, "rows": rows, "target_task_ids": [0, 1, 2, 3, 4]}
+    (a / "results.json").write_text(json.dumps(record))
+    lines = compare(a, b)
+    assert lines[0].endswith("(unfinished: 4 target tasks evaluated so far); 4 target tasks in common")
+    same = re.compile(r"1-rollout (MWCNP|NORML-1|PRE): B - A [+-]0\.00 \[[+-]0\.00, [+-]0\.00\]")
+    assert sum(bool(same.match(line)) for line in lines) == 3, lines  # float32 sums in other orders
+    assert not any("B - A" in line and "ORACLE" in line for line in lines)
+    d = loss["MWCNP"] - loss["NORML-1"]
+    for name in "AB":
+        line = next(x for x in lines if x.startswith(f"1-rollout {name}: MWCNP - NORML-1"))
+        assert f"{d.mean():+.2f}" in line and f"better on {100 * np.mean(d < 0):.0f}% of tasks" in line
+    seed_d = -(returns["MWCNP"] - returns["NORML-1"]).mean((1, 2))  # only B's seeds cover these tasks
+    half = stats.t.ppf(0.975, 1) * seed_d.std(ddof=1) / np.sqrt(2)
+    b_line = next(x for x in lines if x.startswith("1-rollout B: MWCNP - NORML-1"))
+    assert f"(over training seeds [{seed_d.mean() - half:+.2f}, {seed_d.mean() + half:+.2f}])" in b_line
+    assert "over training seeds" not in next(x for x in lines if x.startswith("1-rollout A: MWCNP - NORML-1"))
+
+
+def test_compare_refuses_a_run_with_no_batch_of_its_config(tmp_path, capsys):
+    from experiments.compare import main
+
+    returns = {"MWCNP": np.zeros((2, 2, 3), np.float32)}
+    run = _write_unfinished_run(tmp_path / "run", returns, first_task=0, per_batch=2)
+    (run / "config.json").write_text(json.dumps({"env": {"name": "point"}, "eval": {"n_seeds": 5}}))
+    try:
+        main([str(run), str(run)])
+    except SystemExit as exit_:
+        assert exit_.code == 1
+    err = capsys.readouterr().err
+    assert err.strip().endswith("holds no evaluation batch computed for its config.json"), err
 
 
 def test_walker_end_causes_name_the_rule_that_ended_each_rollout():
