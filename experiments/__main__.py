@@ -5,9 +5,7 @@ from __future__ import annotations
 import importlib
 import sys
 
-from experiments.cli import fail
-
-EXPERIMENTS = ("point", "cartpole", "walker")
+from experiments.cli import EXPERIMENTS, fail
 
 
 def main(argv=None) -> None:

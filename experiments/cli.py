@@ -24,6 +24,10 @@ from mwcnp_jax.norml import with_reference_algorithm
 from mwcnp_jax.pipeline import NumericalFaultError, RunFolderError, run_experiment
 from mwcnp_jax.sharding import DeviceError
 
+EXPERIMENTS = ("point", "cartpole", "walker")
+"""The experiments, by environment name: each is the module ``experiments.<name>``, with its
+``SPEC`` and ``main``."""
+
 
 def split_tool_argv(argv: Sequence[str] | None) -> tuple[list[str], list[str]]:
     """A tool's command line ``[own flags] [-- experiment flags]`` -> (own, experiment flags)."""

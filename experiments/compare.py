@@ -17,7 +17,7 @@ import sys
 from collections.abc import Sequence
 from pathlib import Path
 
-from experiments.cli import fail
+from experiments.cli import EXPERIMENTS, fail
 from mwcnp_jax.io import FileFormatError, read_json
 from mwcnp_jax.pipeline import stored_evaluation
 from mwcnp_jax.report import (
@@ -49,10 +49,20 @@ def _record(run: Path) -> tuple[dict, str]:
     finished, else a partial record from its stored evaluation batches."""
     if (run / "results.json").exists() or not (run / "evaluation").is_dir():
         return _finished_record(run / "results.json"), "finished"
-    env_name = read_json(run / "config.json", "run config")["env"]["name"]
-    metric = importlib.import_module(f"experiments.{env_name}").SPEC.metric
+    metric = _metric_of(run / "config.json")
     record = partial_record(stored_evaluation(run), metric)
     return record, f"unfinished: {len(record['target_task_ids'])} target tasks evaluated so far"
+
+
+def _metric_of(config_path: Path) -> str:
+    """The metric of the experiment whose environment a run's ``config.json`` names."""
+    env = read_json(config_path, "run config").get("env")
+    name = env.get("name") if isinstance(env, dict) else None
+    if name not in EXPERIMENTS:
+        raise FileFormatError(
+            f"run config {config_path}: $.env.name is {name!r}, not one of {', '.join(EXPERIMENTS)}"
+        )
+    return importlib.import_module(f"experiments.{name}").SPEC.metric
 
 
 def compare(run_a: Path, run_b: Path) -> list[str]:

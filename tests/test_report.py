@@ -184,18 +184,25 @@ def test_compare_pairs_an_unfinished_evaluation_on_the_tasks_it_stored(tmp_path)
     assert "over training seeds" not in next(x for x in lines if x.startswith("1-rollout A: MWCNP - NORML-1"))
 
 
-def test_compare_refuses_a_run_with_no_batch_of_its_config(tmp_path, capsys):
+def test_compare_refuses_an_unfinished_run_it_cannot_read(tmp_path, capsys):
     from experiments.compare import main
 
     returns = {"MWCNP": np.zeros((2, 2, 3), np.float32)}
     run = _write_unfinished_run(tmp_path / "run", returns, first_task=0, per_batch=2)
-    (run / "config.json").write_text(json.dumps({"env": {"name": "point"}, "eval": {"n_seeds": 5}}))
-    try:
-        main([str(run), str(run)])
-    except SystemExit as exit_:
-        assert exit_.code == 1
-    err = capsys.readouterr().err
-    assert err.strip().endswith("holds no evaluation batch computed for its config.json"), err
+    for config, message in [
+        (
+            {"env": {"name": "point"}, "eval": {"n_seeds": 5}},
+            "holds no evaluation batch computed for its config.json",
+        ),
+        ({"env": {"name": "pendulum"}}, "$.env.name is 'pendulum', not one of point, cartpole, walker"),
+    ]:
+        (run / "config.json").write_text(json.dumps(config))
+        try:
+            main([str(run), str(run)])
+        except SystemExit as exit_:
+            assert exit_.code == 1
+        err = capsys.readouterr().err
+        assert err.strip().endswith(message) and "Traceback" not in err, err
 
 
 def test_walker_end_causes_name_the_rule_that_ended_each_rollout():
