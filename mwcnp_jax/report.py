@@ -131,10 +131,10 @@ def paired_rows(record: dict) -> list[dict]:
 
 
 def partial_record(stored: dict[str, dict], metric: str) -> dict:
-    """The rows and paired differences of an unfinished evaluation, on the target tasks every
-    setting has stored: ``stored`` as from :func:`mwcnp_jax.pipeline.stored_evaluation` -> a
-    record with the results record's ``metric``, ``target_task_ids``, ``rows`` (``per_task``,
-    ``per_train_seed_mean``) and ``paired``."""
+    """The rows of an unfinished evaluation, on the target tasks every setting has stored:
+    ``stored`` as from :func:`mwcnp_jax.pipeline.stored_evaluation` -> a record with the results
+    record's ``metric``, ``target_task_ids`` and ``rows`` (``per_task``, ``per_train_seed_mean``),
+    which :func:`paired_rows` reads."""
     task_ids = sorted(set.intersection(*(set(part["task_ids"]) for part in stored.values())))
     rows = []
     for setting, part in stored.items():
@@ -150,15 +150,13 @@ def partial_record(stored: dict[str, dict], metric: str) -> dict:
                         "per_train_seed_mean": [float(v) for v in per_seed],
                     }
                 )
-    record = {"metric": metric, "target_task_ids": task_ids, "rows": rows}
-    record["paired"] = paired_rows(record)
-    return record
+    return {"metric": metric, "target_task_ids": task_ids, "rows": rows}
 
 
 def on_tasks(record: dict, task_ids: list[int]) -> dict:
-    """``record``'s rows and paired differences on the target tasks ``task_ids`` (a subset of
-    its own). Per-seed means cover all of a record's tasks, so they are dropped where the subset
-    is smaller, and with them the intervals over training seeds."""
+    """``record``'s ``metric``, ``target_task_ids`` and ``rows`` on the target tasks ``task_ids``
+    (a subset of its own). Per-seed means cover all of a record's tasks, so they are dropped where
+    the subset is smaller, and with them :func:`paired_rows`' intervals over training seeds."""
     if task_ids == record["target_task_ids"]:
         return record
     kept = [record["target_task_ids"].index(i) for i in task_ids]
@@ -166,9 +164,7 @@ def on_tasks(record: dict, task_ids: list[int]) -> dict:
         {**row, "per_task": [row["per_task"][k] for k in kept], "per_train_seed_mean": None}
         for row in record["rows"]
     ]
-    subset = {"metric": record["metric"], "target_task_ids": list(task_ids), "rows": rows}
-    subset["paired"] = paired_rows(subset)
-    return subset
+    return {"metric": record["metric"], "target_task_ids": list(task_ids), "rows": rows}
 
 
 def physics_summary(evaluations: dict, meta_history: list | None) -> dict:

@@ -7,12 +7,13 @@ import sys
 from pathlib import Path
 
 import numpy as np
+import pytest
 from scipy import stats
 from subprocess_env import subprocess_env
 
 from experiments.compare import compare
 from experiments.point import SPEC as POINT_SPEC
-from mwcnp_jax.checkpoint import save_checkpoint
+from mwcnp_jax.checkpoint import read_checkpoint_tree, save_checkpoint
 from mwcnp_jax.pipeline import LOGGING_ONLY_FIELDS
 from mwcnp_jax.report import paired_difference, paired_lines, paired_rows
 
@@ -189,20 +190,27 @@ def test_compare_refuses_an_unfinished_run_it_cannot_read(tmp_path, capsys):
 
     returns = {"MWCNP": np.zeros((2, 2, 3), np.float32)}
     run = _write_unfinished_run(tmp_path / "run", returns, first_task=0, per_batch=2)
-    for config, message in [
+    config = (run / "config.json").read_text()
+    other_models = _write_unfinished_run(tmp_path / "other_models", returns, first_task=0, per_batch=2)
+    batch = other_models / "evaluation" / "1-rollout_tasks_0.ckpt"
+    tree, meta = read_checkpoint_tree(batch)
+    save_checkpoint(
+        batch.with_name("1-rollout_tasks_2.ckpt"), tree, {**meta, "task_ids": [2, 3], "models": "n"}
+    )
+    for folder, new_config, message in [
         (
+            run,
             {"env": {"name": "point"}, "eval": {"n_seeds": 5}},
             "holds no evaluation batch computed for its config.json",
         ),
-        ({"env": {"name": "pendulum"}}, "$.env.name is 'pendulum', not one of point, cartpole, walker"),
+        (run, {"env": {"name": "pendulum"}}, "$.env.name is 'pendulum', not one of point, cartpole, walker"),
+        (other_models, None, "its evaluation batches were computed with 2 sets of trained models"),
     ]:
-        (run / "config.json").write_text(json.dumps(config))
-        try:
-            main([str(run), str(run)])
-        except SystemExit as exit_:
-            assert exit_.code == 1
+        (folder / "config.json").write_text(config if new_config is None else json.dumps(new_config))
+        with pytest.raises(SystemExit) as exit_:
+            main([str(folder), str(folder)])
         err = capsys.readouterr().err
-        assert err.strip().endswith(message) and "Traceback" not in err, err
+        assert exit_.value.code == 1 and err.strip().endswith(message) and "Traceback" not in err, err
 
 
 def test_walker_end_causes_name_the_rule_that_ended_each_rollout():
