@@ -589,28 +589,33 @@ def evaluate_stage(
 
     models = models_digest(meta_params, cnp_model) if store is not None else None
     computed_by = _computed_by() if store is not None else {}
-    results, n_loaded = {}, 0
-    with tqdm(total=len(settings) * len(batches), desc="evaluate", unit="batch", dynamic_ncols=True) as bar:
-        for setting in settings:
-            n = env.horizon if setting.n_context_transitions is None else setting.n_context_transitions
-            parts = []
-            for batch in batches:
+    # Every (setting, batch), with its stored part where one was saved for this identity: the
+    # bar starts at the loaded count, so its rate and time left count computed batches only.
+    plan = []
+    for setting in settings:
+        n = env.horizon if setting.n_context_transitions is None else setting.n_context_transitions
+        for batch in batches:
+            saved_as = None
+            if store is not None:
+                meta = batch_identity(identity, setting.name, target_ids[batch], size, models)
+                saved_as = (store / f"{setting.name}_tasks_{batch[0]}-{batch[-1]}.ckpt", meta, computed_by)
+            stored = None if saved_as is None else _stored_batch(*saved_as[:2], batch.size, output_shapes)
+            plan.append((setting, n, batch, saved_as, stored))
+    n_loaded = sum(stored is not None for *_, stored in plan)
+    parts: dict[str, list] = {setting.name: [] for setting in settings}
+    with tqdm(total=len(plan), initial=n_loaded, desc="evaluate", unit="batch", dynamic_ncols=True) as bar:
+        for setting, n, batch, saved_as, stored in plan:
+            if stored is None:
                 bar.set_postfix_str(f"{setting.name}, tasks {batch[0]}-{batch[-1]}")
                 padded = np.resize(target_ids[batch], size)  # repeats, dropped below
                 args = (meta_params, cnp_model, keys, n, jnp.asarray(padded), int(batch[0]))
-                saved_as = None
-                if store is not None:
-                    meta = batch_identity(identity, setting.name, target_ids[batch], size, models)
-                    saved_as = (
-                        store / f"{setting.name}_tasks_{batch[0]}-{batch[-1]}.ckpt",
-                        meta,
-                        computed_by,
-                    )
-                part, loaded = _evaluated_batch(evaluate, args, batch.size, saved_as, output_shapes)
-                parts.append(part)
-                n_loaded += loaded
+                stored = _computed_batch(evaluate, args, batch.size, saved_as)
                 bar.update()
-            results[setting.name] = jax.tree_util.tree_map(lambda *xs: np.concatenate(xs, axis=1), *parts)
+            parts[setting.name].append(stored)
+    results = {
+        name: jax.tree_util.tree_map(lambda *xs: np.concatenate(xs, axis=1), *setting_parts)
+        for name, setting_parts in parts.items()
+    }
     if n_loaded:
         log.info("evaluation: %d of %d batches loaded from %s", n_loaded, len(settings) * len(batches), store)
     return results
@@ -716,22 +721,18 @@ def _computed_by() -> dict:
     return {"git": provenance.git_commit(), "device": provenance.devices()["device_kind"]}
 
 
-def _evaluated_batch(evaluate, args: tuple, n_kept: int, saved_as: tuple[Path, dict, dict] | None, shapes):
+def _computed_batch(evaluate, args: tuple, n_kept: int, saved_as: tuple[Path, dict, dict] | None):
     """``evaluate(*args)`` on the host, cut to its first ``n_kept`` tasks (the rest pad the
-    batch); with ``saved_as = (path, meta, computed_by)``, loaded from ``path`` where it was saved
-    with ``meta``, else computed and saved there with ``meta`` and ``"computed"``:
-    ``computed_by`` (:func:`_computed_by`) and the batch's seconds (its compile included)
-    -> ``(part, whether it was loaded)``. ``shapes()``: ``evaluate``'s output shapes."""
-    part = None if saved_as is None else _stored_batch(*saved_as[:2], n_kept, shapes)
-    if part is not None:
-        return part, True
+    batch); with ``saved_as = (path, meta, computed_by)``, saved to ``path`` with ``meta`` and
+    ``"computed"``: ``computed_by`` (:func:`_computed_by`) and the batch's seconds (its compile
+    included)."""
     start = time.perf_counter()
     part = jax.tree_util.tree_map(lambda x: x[:, :n_kept], to_host(evaluate(*args)))
     if saved_as is not None:
         path, meta, computed_by = saved_as
         computed = {**computed_by, "seconds": round(time.perf_counter() - start, 3)}
         save_checkpoint(path, part, {**meta, "computed": computed})
-    return part, False
+    return part
 
 
 def _stored_batch(path: Path, meta: dict, n_kept: int, shapes):

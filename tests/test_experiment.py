@@ -275,6 +275,8 @@ def test_interrupted_evaluation_resumes_from_its_stored_batches(capsys, finished
     code, err = run_in_process(capsys, argv)
     assert code == 0, err[-3000:]
     assert f"{len(stored)} of {len(stored)} batches loaded" in (out / "logs" / "run.log").read_text()
+    # The bar starts at the loaded count, so that its rate and time left count computed batches only.
+    assert f"| {len(stored)}/{len(stored)} [" in err and f"| 0/{len(stored)} [" not in err
     rows = lambda p: json.loads((p / "results.json").read_text())["rows"]
     assert rows(out) == rows(finished_run) and not (out / "evaluation").exists()
     # Every batch was computed by the first process (the second loaded them all): their seconds
