@@ -21,7 +21,7 @@ from mwcnp_jax.config import ExperimentConfig
 from mwcnp_jax.io import FileFormatError
 from mwcnp_jax.memory import MemoryBudgetError
 from mwcnp_jax.norml import with_reference_algorithm
-from mwcnp_jax.pipeline import NumericalFaultError, RunFolderError, run_experiment
+from mwcnp_jax.pipeline import EvaluationShareStored, NumericalFaultError, RunFolderError, run_experiment
 from mwcnp_jax.sharding import DeviceError
 
 EXPERIMENTS = ("point", "cartpole", "walker")
@@ -187,6 +187,9 @@ def run_main(cfg, run: Callable[[], object]) -> None:
         fail(str(err))
     except OSError as err:
         fail(f"{err.strerror or err}: {getattr(err, 'filename', '') or ''}".rstrip(": "))
+    except EvaluationShareStored as stopped:  # done as asked: the other shares finish the run
+        close_progress_bars()
+        print(f"stopped: {stopped}", file=sys.stderr, flush=True)
     except KeyboardInterrupt:
         fail("interrupted; run the same command again to resume", status=130)
 

@@ -86,6 +86,12 @@ class ExperimentConfig(Generic[EnvT]):
     reuse_training_from: Path | None = None
     """A finished run folder of this config (eval.* may differ): evaluate its meta-policy and CNP
     instead of training them."""
+    eval_share: tuple[int, int] = (0, 1)
+    """``K N``: compute only every N-th batch of target tasks of the evaluation, from the K-th
+    (0-based; default ``0 1``: all of them), so that N processes or machines, each evaluating in a
+    copy of the run folder with its own K, split the evaluation. A process stops once its share
+    is stored (exit 0, no results); copy every share's ``evaluation/*.ckpt`` into one folder and
+    run again there: it loads them all and finishes. Not part of ``config.json``."""
     env: EnvT
     norml: NormlConfig = NormlConfig()
     cnp: CNPConfig = CNPConfig()
@@ -99,10 +105,14 @@ class ExperimentConfig(Generic[EnvT]):
         "meta_chunk_iterations": "(0, inf)",
         "diagnostics_every": "(0, inf)",
         "max_diverged_fraction": "[0, 1]",
+        "eval_share": "[0, inf)",  # and K < N, below
     }
 
     def __post_init__(self):
         check_ranges(self, self.RANGES, "")
+        share, of = self.eval_share
+        if not 0 <= share < of:
+            raise ValueError(f"eval_share={share} {of}: needs 0 <= K < N (K N: the K-th of N shares)")
         if self.prng_impl not in typing.get_args(PrngImpl):
             raise ValueError(
                 f"unknown PRNG implementation {self.prng_impl!r}; "

@@ -54,6 +54,11 @@ from mwcnp_jax.sharding import available_devices, batch_mesh, to_host
 log = logging.getLogger("mwcnp_jax")
 
 
+class EvaluationShareStored(Exception):
+    """This process's share of the evaluation (``eval_share``) is stored; other shares' batches
+    are missing, so the run stops here, unfinished by design."""
+
+
 class NumericalFaultError(RuntimeError):
     """Training produced non-finite updates; the last good checkpoint is kept."""
 
@@ -83,7 +88,8 @@ def _jsonable(obj: Any) -> Any:
     return obj
 
 
-VOLATILE_FIELDS = ("out", "overwrite", "spec")  # not part of a run's identity (spec: fixed by the experiment)
+# not part of a run's identity (spec: fixed by the experiment; eval_share: which process computes what)
+VOLATILE_FIELDS = ("out", "overwrite", "spec", "eval_share")
 
 
 def config_record(cfg: ExperimentConfig) -> dict:
@@ -567,6 +573,7 @@ def evaluate_stage(
     keep_rollouts: bool = True,
     store: Path | None = None,
     identity: dict | None = None,
+    share: tuple[int, int] = (0, 1),
 ) -> dict[str, TaskEvaluation]:
     """Adapt and evaluate on the target tasks for every setting and seed, in batches of
     ``eval_cfg.tasks_per_batch`` target tasks.
@@ -579,6 +586,10 @@ def evaluate_stage(
     names what computed it (:func:`batch_identity`: ``identity``, e.g. the run's config, the
     batch and a digest of the trained models). Run again, the stage loads each batch whose saved
     metadata match and computes the others, so an interrupted evaluation loses one batch at most.
+
+    ``share = (K, N)`` computes only the batches whose index (settings x batches, in order) is K
+    modulo N; where another share's batch is not stored, :class:`EvaluationShareStored` is raised
+    once this share's are.
     """
     target_ids = np.asarray(env.target_task_ids)
     size, batches = task_batches(len(target_ids), eval_cfg.tasks_per_batch, 1 if mesh is None else mesh.size)
@@ -602,9 +613,16 @@ def evaluate_stage(
             stored = None if saved_as is None else _stored_batch(*saved_as[:2], batch.size, output_shapes)
             plan.append((setting, n, batch, saved_as, stored))
     n_loaded = sum(stored is not None for *_, stored in plan)
+    part_of, n_shares = share
+    others = {i for i, (*_, stored) in enumerate(plan) if stored is None and i % n_shares != part_of}
+    if others and store is None:
+        raise ValueError("an evaluation split into shares needs a store for its batches")
     parts: dict[str, list] = {setting.name: [] for setting in settings}
-    with tqdm(total=len(plan), initial=n_loaded, desc="evaluate", unit="batch", dynamic_ncols=True) as bar:
-        for setting, n, batch, saved_as, stored in plan:
+    total = len(plan) - len(others)
+    with tqdm(total=total, initial=n_loaded, desc="evaluate", unit="batch", dynamic_ncols=True) as bar:
+        for i, (setting, n, batch, saved_as, stored) in enumerate(plan):
+            if i in others:
+                continue
             if stored is None:
                 bar.set_postfix_str(f"{setting.name}, tasks {batch[0]}-{batch[-1]}")
                 padded = np.resize(target_ids[batch], size)  # repeats, dropped below
@@ -612,6 +630,12 @@ def evaluate_stage(
                 stored = _computed_batch(evaluate, args, batch.size, saved_as)
                 bar.update()
             parts[setting.name].append(stored)
+    if others:
+        raise EvaluationShareStored(
+            f"share {part_of} of {n_shares} of the evaluation is stored in {store}; {len(others)} of "
+            f"the {len(plan)} batches belong to other shares: copy their *.ckpt into {store} and "
+            "run again without --eval-share to finish"
+        )
     results = {
         name: jax.tree_util.tree_map(lambda *xs: np.concatenate(xs, axis=1), *setting_parts)
         for name, setting_parts in parts.items()
@@ -995,6 +1019,7 @@ def _run_stages(
         keep_rollouts=report.needs_rollouts(spec.figures),
         store=store,
         identity=identity,
+        share=cfg.eval_share,
     )
     seconds["evaluate"] = time.perf_counter() - start
     batches_computed = stored_batches_computed(store, identity, models_digest(meta_params, cnp_model))

@@ -6,6 +6,7 @@ the same ``main`` in-process.
 """
 
 import json
+import shutil
 import signal
 import subprocess
 import sys
@@ -285,6 +286,33 @@ def test_interrupted_evaluation_resumes_from_its_stored_batches(capsys, finished
     assert record["stage_seconds"]["evaluate_batches"] > 0
     (source,) = record["provenance"]["evaluation_sources"]
     assert source == {"git": record["provenance"]["git"], "device": jax.devices()[0].device_kind}
+
+
+def test_evaluation_split_into_shares_finishes_with_the_results_of_one_process(
+    capsys, finished_run, tmp_path
+):
+    """Two shares of an evaluation-only run, each in a folder of its own, store alternate batches
+    and stop; with the second's batches copied into the first's folder, the run finishes there
+    with the results of the evaluation computed in one process."""
+    base = [*TINY, "--reuse-training-from", str(finished_run), "--eval.tasks-per-batch", "4"]  # 3 batches
+    one_process = tmp_path / "one_process"
+    code, err = run_in_process(capsys, [*base, "--out", str(one_process)])
+    assert code == 0, err[-3000:]
+    folders = [tmp_path / "share0", tmp_path / "share1"]
+    for k, out in enumerate(folders):
+        code, err = run_in_process(capsys, [*base, "--out", str(out), "--eval-share", str(k), "2"])
+        assert code == 0, err[-3000:]
+        assert f"stopped: share {k} of 2" in err and not (out / "results.json").exists()
+    stored = [sorted(p.name for p in (out / "evaluation").glob("*.ckpt")) for out in folders]
+    assert stored[0] and stored[1] and not set(stored[0]) & set(stored[1])
+    for name in stored[1]:
+        shutil.copy(folders[1] / "evaluation" / name, folders[0] / "evaluation")
+    code, err = run_in_process(capsys, [*base, "--out", str(folders[0])])
+    assert code == 0, err[-3000:]
+    n = len(stored[0]) + len(stored[1])
+    assert f"{n} of {n} batches loaded" in (folders[0] / "logs" / "run.log").read_text()
+    rows = lambda p: json.loads((p / "results.json").read_text())["rows"]
+    assert rows(folders[0]) == rows(one_process)
 
 
 def test_evaluation_only_run_reuses_the_trained_models(capsys, finished_run, tmp_path):

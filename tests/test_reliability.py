@@ -54,6 +54,7 @@ CASES = [
         [*QUICK, "--eval.imagination-noise", "-1"],
         "imagination_noise must be non-negative and finite",
     ),
+    (point.main, [*QUICK, "--eval-share", "2", "2"], "eval_share=2 2: needs 0 <= K < N"),
 ]
 
 
