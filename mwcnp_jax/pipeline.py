@@ -598,6 +598,9 @@ def evaluate_stage(
 
     output_shapes = functools.cache(lambda: batch_output_shapes(evaluate, meta_params, cnp_model, keys, size))
 
+    part_of, n_shares = share
+    if n_shares > 1 and store is None:
+        raise ValueError("an evaluation split into shares needs a store for its batches")
     models = models_digest(meta_params, cnp_model) if store is not None else None
     computed_by = _computed_by() if store is not None else {}
     # Every (setting, batch), with its stored part where one was saved for this identity: the
@@ -613,15 +616,12 @@ def evaluate_stage(
             stored = None if saved_as is None else _stored_batch(*saved_as[:2], batch.size, output_shapes)
             plan.append((setting, n, batch, saved_as, stored))
     n_loaded = sum(stored is not None for *_, stored in plan)
-    part_of, n_shares = share
-    others = {i for i, (*_, stored) in enumerate(plan) if stored is None and i % n_shares != part_of}
-    if others and store is None:
-        raise ValueError("an evaluation split into shares needs a store for its batches")
+    other_shares = {i for i, (*_, stored) in enumerate(plan) if stored is None and i % n_shares != part_of}
     parts: dict[str, list] = {setting.name: [] for setting in settings}
-    total = len(plan) - len(others)
+    total = len(plan) - len(other_shares)
     with tqdm(total=total, initial=n_loaded, desc="evaluate", unit="batch", dynamic_ncols=True) as bar:
         for i, (setting, n, batch, saved_as, stored) in enumerate(plan):
-            if i in others:
+            if i in other_shares:
                 continue
             if stored is None:
                 bar.set_postfix_str(f"{setting.name}, tasks {batch[0]}-{batch[-1]}")
@@ -630,9 +630,9 @@ def evaluate_stage(
                 stored = _computed_batch(evaluate, args, batch.size, saved_as)
                 bar.update()
             parts[setting.name].append(stored)
-    if others:
+    if other_shares:
         raise EvaluationShareStored(
-            f"share {part_of} of {n_shares} of the evaluation is stored in {store}; {len(others)} of "
+            f"share {part_of} of {n_shares} of the evaluation is stored in {store}; {len(other_shares)} of "
             f"the {len(plan)} batches belong to other shares: copy their *.ckpt into {store} and "
             "run again without --eval-share to finish"
         )
@@ -641,7 +641,7 @@ def evaluate_stage(
         for name, setting_parts in parts.items()
     }
     if n_loaded:
-        log.info("evaluation: %d of %d batches loaded from %s", n_loaded, len(settings) * len(batches), store)
+        log.info("evaluation: %d of %d batches loaded from %s", n_loaded, len(plan), store)
     return results
 
 
