@@ -304,7 +304,11 @@ def test_evaluation_split_into_shares_finishes_with_the_results_of_one_process(
         assert code == 0, err[-3000:]
         assert f"stopped: share {k} of 2" in err and not (out / "results.json").exists()
     stored = [sorted(p.name for p in (out / "evaluation").glob("*.ckpt")) for out in folders]
-    assert stored[0] and stored[1] and not set(stored[0]) & set(stored[1])
+    # One setting, so the plan is the batches in task order: share K took those at K modulo 2.
+    first_task = lambda name: int(name.rsplit("_tasks_", 1)[1].split("-")[0])
+    in_plan_order = sorted(stored[0] + stored[1], key=first_task)
+    assert len(in_plan_order) == 3 and len(set(in_plan_order)) == 3
+    assert stored == [sorted(in_plan_order[0::2]), sorted(in_plan_order[1::2])]
     for name in stored[1]:
         shutil.copy(folders[1] / "evaluation" / name, folders[0] / "evaluation")
     code, err = run_in_process(capsys, [*base, "--out", str(folders[0])])
