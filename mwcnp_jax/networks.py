@@ -78,18 +78,22 @@ NORML_INIT = nn.initializers.truncated_normal(stddev=0.1)
 class GaussianPolicy(nn.Module):
     """Diagonal Gaussian policy: an MLP mean (unsquashed) and one learned log-std per action.
 
-    ``__call__(obs [..., obs_dim]) -> (mean [..., act_dim], log_std [act_dim])``.
+    ``__call__(obs [..., obs_dim]) -> (mean [..., act_dim], log_std [act_dim])``; the log-std is
+    the parameter ``log_std``, raised to ``log_std_floor`` where it lies below (None: no floor).
     """
 
     act_dim: int
     hidden: Sequence[int] = (50, 50)
     activation: str = "tanh"
     log_std_init: float = -0.75
+    log_std_floor: float | None = None
 
     @nn.compact
     def __call__(self, obs: jax.Array) -> tuple[jax.Array, jax.Array]:
         mean = MLP(self.hidden, self.act_dim, self.activation, NORML_INIT)(obs)
         log_std = self.param("log_std", nn.initializers.constant(self.log_std_init), (self.act_dim,))
+        if self.log_std_floor is not None:
+            log_std = jnp.maximum(log_std, self.log_std_floor)
         return mean, log_std
 
 

@@ -17,24 +17,27 @@ receive gradients. Rollout data enters every loss as a constant: the outer loss 
 from __future__ import annotations
 
 import dataclasses
+import math
 import typing
 from typing import ClassVar, Literal, NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 import optax
 from flax import struct
 
-from mwcnp_jax.diagnostics import meta_diagnostics
+from mwcnp_jax.diagnostics import flat_groups, meta_diagnostics
 from mwcnp_jax.envs.base import Environment
 from mwcnp_jax.networks import ACTIVATIONS, Activation, GaussianPolicy, PseudoAdvantage, gaussian_log_prob
-from mwcnp_jax.numerics import guarded_update, masked_mean
+from mwcnp_jax.numerics import guarded_update, keep_if, masked_mean
 from mwcnp_jax.ranges import check_ranges
 from mwcnp_jax.rollout import SAMPLERS, Transition, batched_real_rollouts, mean_episode_return, physics_counts
 from mwcnp_jax.sharding import Mesh, constrain
 
 Variant = Literal["norml", "maml", "dr"]
 VARIANTS: tuple[str, ...] = typing.get_args(Variant)
+LR_SCHEDULES = ("linear", "constant", "cosine")
 PHASES_PER_BATCH = 2  # rollout phases of a task batch: pre-update (inner) and post-update (outer)
 
 
@@ -54,9 +57,30 @@ class NormlConfig:
     use_offset: bool = True
     """Add the learned offset e to the inner step: theta' = theta - alpha * grad + e."""
     outer_lr: float = 6e-3
-    """Adam learning rate of the outer (meta) update."""
+    """Adam learning rate of the outer (meta) update (the schedule's peak)."""
+    lr_schedule: Literal["linear", "constant", "cosine"] = "linear"
+    """The outer rate over the run's Adam steps: decayed linearly to 0 (the reference), constant,
+    or cosine-decayed to 0."""
+    lr_warmup_iterations: int = 0
+    """Iterations over which the outer rate first rises linearly from 0 to outer_lr."""
+    outer_epochs: int = 1
+    """Epochs K of the outer objective per iteration on the iteration's batch. 1: one step of the
+    policy gradient (the reference); K > 1: K epochs of the clipped surrogate, the inner step and
+    the adapted policy's log-probabilities recomputed each epoch (second order)."""
+    outer_minibatches: int = 1
+    """Minibatches over the iteration's tasks per epoch, an Adam step each (a fresh split of the
+    tasks every epoch); tasks_per_iteration must divide by it."""
+    clip_ratio: float = 0.2
+    """The surrogate's clip: the adapted policy's probability ratio to the sampling one is clipped
+    to [1 - clip_ratio, 1 + clip_ratio] (used when outer_epochs or outer_minibatches > 1)."""
+    target_kl: float = 0.0
+    """Stop an iteration's remaining outer steps once the approximate KL of the adapted policies to
+    the sampling ones exceeds this; 0 never stops."""
     log_std_init: float = -0.75
     """Initial log standard deviation of the Gaussian policy (state-independent, learned)."""
+    log_std_floor: float | None = None
+    """The policy's log standard deviation never goes below this (before and after the inner
+    step); None: no floor."""
     n_iterations: int = 1000
     """Meta-training iterations (outer updates)."""
     tasks_per_iteration: int = 10
@@ -94,6 +118,11 @@ class NormlConfig:
         "gamma": "(0, 1]",
         "inner_lr": "[0, inf)",
         "outer_lr": "(0, inf)",
+        "lr_warmup_iterations": "[0, inf)",
+        "outer_epochs": "(0, inf)",
+        "outer_minibatches": "(0, inf)",
+        "clip_ratio": "(0, inf)",
+        "target_kl": "[0, inf)",
         "log_std_init": "(-inf, inf)",
         "n_iterations": "(0, inf)",
         "tasks_per_iteration": "(0, inf)",
@@ -125,6 +154,30 @@ class NormlConfig:
             )
         if self.log_dtype not in ("float32", "float16"):
             raise ValueError(f"log_dtype must be float32 or float16, got {self.log_dtype!r}")
+        if self.lr_schedule not in LR_SCHEDULES:
+            raise ValueError(f"norml.lr_schedule must be one of {LR_SCHEDULES}, got {self.lr_schedule!r}")
+        if self.tasks_per_iteration % self.outer_minibatches:
+            raise ValueError(
+                f"norml.outer_minibatches={self.outer_minibatches} must divide "
+                f"norml.tasks_per_iteration={self.tasks_per_iteration}"
+            )
+        if self.lr_warmup_iterations >= self.n_iterations and self.lr_warmup_iterations:
+            raise ValueError(
+                f"norml.lr_warmup_iterations must be below norml.n_iterations={self.n_iterations}, "
+                f"got {self.lr_warmup_iterations}"
+            )
+        if self.log_std_floor is not None and not math.isfinite(self.log_std_floor):
+            raise ValueError(f"norml.log_std_floor must be finite or None, got {self.log_std_floor}")
+
+    @property
+    def outer_steps_per_iteration(self) -> int:
+        """Adam steps per meta-iteration: ``outer_epochs * outer_minibatches``."""
+        return self.outer_epochs * self.outer_minibatches
+
+    @property
+    def clipped_surrogate(self) -> bool:
+        """Whether the outer update is the clipped surrogate (more than one step per iteration)."""
+        return self.outer_steps_per_iteration > 1
 
     @property
     def logged_rollouts_per_phase(self) -> int:
@@ -286,7 +339,9 @@ class Networks:
 
 def make_networks(env: Environment, cfg: NormlConfig) -> Networks:
     return Networks(
-        policy=GaussianPolicy(env.act_dim, cfg.policy_hidden, cfg.policy_activation, cfg.log_std_init),
+        policy=GaussianPolicy(
+            env.act_dim, cfg.policy_hidden, cfg.policy_activation, cfg.log_std_init, cfg.log_std_floor
+        ),
         advantage=PseudoAdvantage(cfg.advantage_hidden, cfg.advantage_activation),
     )
 
@@ -443,6 +498,148 @@ def outer_loss(
     return jnp.mean(jax.vmap(one_task)(inner_batch, outer_batch))
 
 
+class SampledOuterBatch(NamedTuple):
+    """What the clipped surrogate reads of the outer phase, fixed at sampling time (``[tasks, R, T]``)."""
+
+    log_prob: jax.Array  # log pi_theta'(a|s) of the adapted policy that sampled the actions
+    advantages: jax.Array  # the real advantages (discounted return minus the baseline)
+
+
+class SurrogateStats(NamedTuple):
+    """Per-step statistics of the clipped surrogate, means over the step's tasks."""
+
+    clip_fraction: jax.Array  # [] share of valid transitions with |ratio - 1| > clip_ratio
+    approx_kl: jax.Array  # [] mean of (ratio - 1) - log ratio, an estimate of KL(old || new)
+
+
+def clipped_outer_loss(
+    nets: Networks,
+    cfg: NormlConfig,
+    params: MetaParams,
+    inner_batch: Transition,
+    outer_batch: Transition,
+    sampled: SampledOuterBatch,
+    horizon: int,
+) -> tuple[jax.Array, SurrogateStats]:
+    """The clipped surrogate of the post-update policy, mean over tasks; batches ``[tasks, R, T]``.
+
+    Each task's inner step is recomputed from ``params`` (second order), and the adapted policy's
+    probability ratio to the sampling one, ``exp(log pi_theta'(a|s) - sampled.log_prob)``, enters
+    ``-mean(min(ratio * A, clip(ratio, 1 - eps, 1 + eps) * A))`` with ``eps = cfg.clip_ratio``.
+    -> ``(loss [], stats)``.
+    """
+
+    def one_task(inner, outer, old_log_prob, advantages):
+        adapted = inner_update(nets, cfg, params, inner, horizon)
+        log_ratio = jnp.where(outer.mask, nets.log_prob(adapted, outer.obs, outer.action) - old_log_prob, 0.0)
+        ratio = jnp.exp(log_ratio)
+        clipped = jnp.clip(ratio, 1.0 - cfg.clip_ratio, 1.0 + cfg.clip_ratio)
+        surrogate = jnp.minimum(ratio * advantages, clipped * advantages)
+        stats = SurrogateStats(
+            masked_mean((jnp.abs(ratio - 1.0) > cfg.clip_ratio).astype(jnp.float32), outer.mask),
+            masked_mean(jax.lax.stop_gradient((ratio - 1.0) - log_ratio), outer.mask),
+        )
+        return -masked_mean(surrogate, outer.mask), stats
+
+    losses, stats = jax.vmap(one_task)(inner_batch, outer_batch, sampled.log_prob, sampled.advantages)
+    return jnp.mean(losses), jax.tree_util.tree_map(jnp.mean, stats)
+
+
+class OuterUpdate(NamedTuple):
+    """The result of one iteration's outer update."""
+
+    params: MetaParams
+    opt_state: optax.OptState
+    skipped: jax.Array  # [] bool: a step was dropped for a non-finite loss or gradient
+    loss: jax.Array  # [] the first step's loss
+    grad_norm: jax.Array  # [] the first step's gradient norm
+    metrics: dict  # per-epoch statistics of the clipped surrogate; empty for one step
+
+
+def policy_gradient_update(nets, cfg, optimizer, state: MetaTrainState, inner_batch, outer_batch, horizon):
+    """The reference's outer update: one Adam step on :func:`outer_loss` -> :class:`OuterUpdate`."""
+    loss, grads = jax.value_and_grad(lambda p: outer_loss(nets, cfg, p, inner_batch, outer_batch, horizon))(
+        state.params
+    )
+    params, opt_state, skipped = guarded_update(optimizer, loss, grads, state.opt_state, state.params)
+    return OuterUpdate(params, opt_state, skipped, loss, optax.tree_utils.tree_norm(grads), {})
+
+
+def clipped_surrogate_update(
+    nets, cfg, optimizer, state: MetaTrainState, inner_batch, outer_batch, adapted, key, horizon
+):
+    """``cfg.outer_epochs`` epochs of ``cfg.outer_minibatches`` Adam steps on
+    :func:`clipped_outer_loss` over the iteration's batches ``[tasks, R, T]``; ``adapted``: the
+    sampling policies ``theta'`` ``[tasks]``; ``key`` splits the tasks into minibatches. With
+    ``cfg.target_kl`` a step whose approximate KL exceeds it and every later step are not taken.
+    -> :class:`OuterUpdate`, whose metrics hold ``clip_fraction/epoch_<k>``,
+    ``approx_kl/epoch_<k>`` (means over the epoch's minibatches, measured before each step) and
+    ``outer_steps_taken``."""
+    log_prob = jax.vmap(nets.log_prob)(adapted, outer_batch.obs, outer_batch.action)
+    advantages = jax.vmap(lambda b: real_advantages(b, cfg, horizon))(outer_batch)
+    sampled = jax.lax.stop_gradient(SampledOuterBatch(log_prob, advantages))
+    per_minibatch = cfg.tasks_per_iteration // cfg.outer_minibatches
+    take = lambda tree, rows: jax.tree_util.tree_map(lambda x: x[rows], tree)
+
+    def minibatch_step(carry, rows):
+        params, opt_state, stopped, skipped = carry
+        (loss, stats), grads = jax.value_and_grad(
+            lambda p: clipped_outer_loss(
+                nets, cfg, p, take(inner_batch, rows), take(outer_batch, rows), take(sampled, rows), horizon
+            ),
+            has_aux=True,
+        )(params)
+        if cfg.target_kl > 0:
+            stopped = stopped | (stats.approx_kl > cfg.target_kl)
+        new_params, new_opt_state, step_skipped = guarded_update(optimizer, loss, grads, opt_state, params)
+        carry = (
+            keep_if(stopped, params, new_params),
+            keep_if(stopped, opt_state, new_opt_state),
+            stopped,
+            skipped | (step_skipped & ~stopped),
+        )
+        return carry, (loss, optax.tree_utils.tree_norm(grads), stats, ~stopped)
+
+    def epoch(carry, epoch_key):
+        order = jax.random.permutation(epoch_key, cfg.tasks_per_iteration)
+        return jax.lax.scan(minibatch_step, carry, order.reshape(cfg.outer_minibatches, per_minibatch))
+
+    start = (state.params, state.opt_state, jnp.zeros((), bool), jnp.zeros((), bool))
+    (params, opt_state, _, skipped), (loss, grad_norm, stats, taken) = jax.lax.scan(
+        epoch, start, jax.random.split(key, cfg.outer_epochs)
+    )
+    metrics: dict[str, jax.Array] = {"outer_steps_taken": jnp.sum(taken).astype(jnp.int32)}
+    for k in range(cfg.outer_epochs):
+        metrics[f"clip_fraction/epoch_{k}"] = jnp.mean(stats.clip_fraction[k])
+        metrics[f"approx_kl/epoch_{k}"] = jnp.mean(stats.approx_kl[k])
+    return OuterUpdate(params, opt_state, skipped, loss[0, 0], grad_norm[0, 0], metrics)
+
+
+def convergence_metrics(
+    cfg: NormlConfig, policy, initial_policy, iteration: jax.Array
+) -> dict[str, jax.Array]:
+    """How far the meta-policy has moved, beside how far Adam could have moved it.
+
+    ``policy``: ``theta`` after the iteration's update; ``initial_policy``: ``theta_0``, or None to
+    leave the distances out; ``iteration``: the iteration's index. -> ``outer_lr`` (the rate of the
+    iteration's first step), ``summed_lr`` (:func:`summed_outer_lr` at the iteration) and per policy
+    group (:func:`mwcnp_jax.diagnostics.flat_groups`) ``moved_rms/<group>``, ``moved_max/<group>``:
+    the RMS and the largest absolute coordinate of ``theta - theta_0``.
+    """
+    schedule = outer_lr_schedule(cfg)
+    summed = jnp.asarray(summed_outer_lr(cfg), jnp.float32)
+    out = {
+        "outer_lr": jnp.asarray(schedule(iteration * cfg.outer_steps_per_iteration), jnp.float32),
+        "summed_lr": summed[jnp.clip(iteration, 0, cfg.n_iterations - 1)],
+    }
+    if initial_policy is not None:
+        moved = flat_groups(jax.tree_util.tree_map(jnp.subtract, policy, initial_policy))
+        for group, values in moved.items():
+            out[f"moved_rms/{group}"] = jnp.sqrt(jnp.mean(values**2))
+            out[f"moved_max/{group}"] = jnp.max(jnp.abs(values))
+    return out
+
+
 def _offset_only(params: MetaParams) -> MetaParams:
     """A mask like ``params``: True on the offset's leaves."""
     flags = lambda tree, flag: jax.tree_util.tree_map(lambda _: flag, tree)
@@ -454,11 +651,40 @@ def _offset_only(params: MetaParams) -> MetaParams:
     )
 
 
+def outer_lr_schedule(cfg: NormlConfig) -> optax.Schedule:
+    """The outer learning rate as a function of the Adam step count, over the run's
+    ``n_iterations * outer_steps_per_iteration`` steps: ``cfg.lr_schedule`` after a linear warmup
+    of ``cfg.lr_warmup_iterations`` iterations (none by default)."""
+    steps = cfg.outer_steps_per_iteration
+    total = cfg.n_iterations * steps
+    warmup = cfg.lr_warmup_iterations * steps
+    if cfg.lr_schedule == "constant":
+        decay = optax.constant_schedule(cfg.outer_lr)
+    elif cfg.lr_schedule == "cosine":
+        decay = optax.cosine_decay_schedule(cfg.outer_lr, total - warmup)
+    else:
+        decay = optax.linear_schedule(cfg.outer_lr, 0.0, total - warmup)
+    if not warmup:
+        return decay
+    return optax.join_schedules([optax.linear_schedule(0.0, cfg.outer_lr, warmup), decay], [warmup])
+
+
+def summed_outer_lr(cfg: NormlConfig) -> np.ndarray:
+    """``[n_iterations]``: the sum of the outer rates of every Adam step up to the end of each
+    iteration, the most any parameter can have moved from its initial value under Adam (whose
+    steps are at most about the rate per coordinate)."""
+    with jax.ensure_compile_time_eval():  # a constant, also when called inside a trace
+        rates = np.asarray(outer_lr_schedule(cfg)(np.arange(cfg.n_iterations * cfg.outer_steps_per_iteration)))
+    return np.cumsum(rates, dtype=np.float64)[
+        cfg.outer_steps_per_iteration - 1 :: cfg.outer_steps_per_iteration
+    ]
+
+
 def make_optimizer(cfg: NormlConfig) -> optax.GradientTransformation:
-    """Adam with the learning rate decayed linearly to 0 over ``n_iterations``; the offset's
-    steps scaled by ``offset_lr_scale`` (Adam's steps do not depend on the gradient's scale, so
-    its updates are scaled, not its gradient)."""
-    transforms = [optax.adam(optax.linear_schedule(cfg.outer_lr, 0.0, cfg.n_iterations))]
+    """Adam at :func:`outer_lr_schedule`; the offset's steps scaled by ``offset_lr_scale``
+    (Adam's steps do not depend on the gradient's scale, so its updates are scaled, not its
+    gradient); the gradient clipped to ``max_grad_norm`` first when it is set."""
+    transforms = [optax.adam(outer_lr_schedule(cfg))]
     if cfg.max_grad_norm > 0:
         transforms.insert(0, optax.clip_by_global_norm(cfg.max_grad_norm))
     if cfg.offset_lr_scale != 1.0:
@@ -508,6 +734,8 @@ class MetaTrainer:
     def step(self, state: MetaTrainState, key: jax.Array, initial_policy: dict | None = None):
         env, cfg, nets = self.env, self.cfg, self.nets
         task_key, inner_key, outer_key = jax.random.split(key, 3)
+        # the minibatch split's own stream, so that the reference update draws what it always drew
+        epoch_key = jax.random.fold_in(key, 3)
         task_ids = self.sample_task_ids(task_key)
         task_params = constrain(env.task_params(task_ids), self.mesh)
         params = state.params
@@ -530,40 +758,46 @@ class MetaTrainer:
             sampler=cfg.sampler,
         )
         outer_batch = constrain(outer_batch, self.mesh)
-        loss, grads = jax.value_and_grad(
-            lambda p: outer_loss(nets, cfg, p, inner_batch, outer_batch, env.horizon)
-        )(params)
-
-        new_params, opt_state, skipped = guarded_update(
-            make_optimizer(cfg), loss, grads, state.opt_state, params
-        )
+        optimizer = make_optimizer(cfg)
+        if cfg.clipped_surrogate:
+            update = clipped_surrogate_update(
+                nets, cfg, optimizer, state, inner_batch, outer_batch, adapted, epoch_key, env.horizon
+            )
+        else:
+            update = policy_gradient_update(
+                nets, cfg, optimizer, state, inner_batch, outer_batch, env.horizon
+            )
         new_state = MetaTrainState(
-            params=new_params,
-            opt_state=opt_state,
+            params=update.params,
+            opt_state=update.opt_state,
             iteration=state.iteration + 1,
-            skipped_updates=state.skipped_updates + skipped.astype(jnp.int32),
+            skipped_updates=state.skipped_updates + update.skipped.astype(jnp.int32),
         )
         counts = physics_counts(env, inner_batch) + physics_counts(env, outer_batch)
         metrics = {
             # the mean per task of the mean return per kept episode
             "pre_update_return": jnp.mean(jax.vmap(mean_episode_return)(inner_batch)),
             "post_update_return": jnp.mean(jax.vmap(mean_episode_return)(outer_batch)),
-            "outer_loss": loss,
-            "grad_norm": optax.tree_utils.tree_norm(grads),
-            "update_skipped": skipped,
+            "outer_loss": update.loss,
+            "grad_norm": update.grad_norm,
+            "update_skipped": update.skipped,
             # int32 counts over both phases' rollouts, summed per chunk in the logs
             "diverged_steps": counts[0],
             "real_steps": counts[1],
-            "diagnostics": meta_diagnostics(
-                params.policy,
-                params.inner_lr,
-                initial_policy,
-                parts,
-                adapted,
-                inner_batch,
-                outer_batch,
-                env.action_clip,
-            ),
+            "diagnostics": {
+                **meta_diagnostics(
+                    params.policy,
+                    params.inner_lr,
+                    initial_policy,
+                    parts,
+                    adapted,
+                    inner_batch,
+                    outer_batch,
+                    env.action_clip,
+                ),
+                **convergence_metrics(cfg, update.params.policy, initial_policy, state.iteration),
+                **update.metrics,
+            },
         }
         keep_n = cfg.logged_rollouts_per_phase
         both = jax.tree_util.tree_map(
