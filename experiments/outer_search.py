@@ -50,14 +50,15 @@ SCALES: dict[str, tuple[str, ...]] = {
 """Per environment: the flags that set the search scale (iterations and seeds come from
 ``--iterations`` and ``--seeds``)."""
 
-DEFAULT_ITERATIONS = {"point": 300, "cartpole": 200, "walker": 100}
+DEFAULT_ITERATIONS = {"point": 1000, "cartpole": 200, "walker": 100}
 
 CANDIDATES: dict[str, dict[str, tuple[str, ...]]] = {
     "point": {
         "reference": (),
-        "k5": ("--norml.outer-epochs", "5"),
-        "k5_lr2e-3": ("--norml.outer-epochs", "5", "--norml.outer-lr", "2e-3"),
-        "k5_mb2": ("--norml.outer-epochs", "5", "--norml.outer-minibatches", "2"),
+        "k5_lr1.2e-3": ("--norml.outer-epochs", "5", "--norml.outer-lr", "1.2e-3"),
+        "k5_kl0.01": ("--norml.outer-epochs", "5", "--norml.target-kl", "0.01"),
+        "k3_lr2e-3": ("--norml.outer-epochs", "3", "--norml.outer-lr", "2e-3"),
+        "k5_lr6e-4": ("--norml.outer-epochs", "5", "--norml.outer-lr", "6e-4"),
     },
     "cartpole": {
         "reference": (),

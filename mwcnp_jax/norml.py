@@ -673,11 +673,12 @@ def summed_outer_lr(cfg: NormlConfig) -> np.ndarray:
     """``[n_iterations]``: the sum of the outer rates of every Adam step up to the end of each
     iteration, the most any parameter can have moved from its initial value under Adam (whose
     steps are at most about the rate per coordinate)."""
+    steps = np.arange(cfg.n_iterations * cfg.outer_steps_per_iteration)
     with jax.ensure_compile_time_eval():  # a constant, also when called inside a trace
-        rates = np.asarray(outer_lr_schedule(cfg)(np.arange(cfg.n_iterations * cfg.outer_steps_per_iteration)))
-    return np.cumsum(rates, dtype=np.float64)[
-        cfg.outer_steps_per_iteration - 1 :: cfg.outer_steps_per_iteration
-    ]
+        # broadcast: a constant schedule returns one value whatever the step
+        rates = np.broadcast_to(np.asarray(outer_lr_schedule(cfg)(steps)), steps.shape)
+    per_iteration = cfg.outer_steps_per_iteration
+    return np.cumsum(rates, dtype=np.float64)[per_iteration - 1 :: per_iteration]
 
 
 def make_optimizer(cfg: NormlConfig) -> optax.GradientTransformation:

@@ -159,6 +159,9 @@ def test_schedules_span_the_run_after_the_warmup(schedule):
     assert end == pytest.approx(1.0) if schedule == "constant" else end < 0.05
     summed = summed_outer_lr(cfg)
     assert summed.shape == (20,) and summed[-1] == pytest.approx(rates.sum(), rel=1e-6)
+    no_warmup = dataclasses.replace(cfg, lr_warmup_iterations=0)
+    first_iteration = sum(float(outer_lr_schedule(no_warmup)(step)) for step in range(6))
+    assert summed_outer_lr(no_warmup)[0] == pytest.approx(first_iteration)
 
 
 def test_meta_training_logs_convergence_and_surrogate_metrics(point_env, tiny_norml):
