@@ -1,5 +1,5 @@
 """Cart-pole with a hidden angle-sensor bias (paper Fig. 3):
-``python -m experiments.cartpole [--preset paper|clipped|full_obs|quick]``.
+``python -m experiments.cartpole [--preset paper|tuned|full_obs|quick]``.
 
 Two test settings: the adaptation reads only the first 5 or the first 50 transitions of one real
 rollout (NORML-1 and MWCNP's context); ORACLE reads 25 full real rollouts.
@@ -7,9 +7,10 @@ rollout (NORML-1 and MWCNP's context); ORACLE reads 25 full real rollouts.
 Presets: ``paper`` (the default) is the setup of the NoRML reference code behind the paper's
 numbers: its normalised observation (the velocities hidden at -1), its sampler (25 windows of
 500 steps with resets, completed episodes only), reward 0 on the failing step, its cart-pole
-NORML config. ``clipped`` is ``paper`` with the stronger outer update: 5 epochs of the clipped
-surrogate per iteration (``norml.outer_epochs``), chosen by ``python -m experiments.outer_search
-cartpole`` (results/README.md). ``full_obs`` is the earlier setup (the full sensed state, one episode per rollout,
+NORML config. ``tuned`` is ``paper`` with the outer update the search of results/README.md chose
+(``python -m experiments.outer_search cartpole`` and the 1000-iteration runs beside it): the
+reference's single policy-gradient step at a constant outer rate (``norml.lr_schedule``) instead
+of one decayed to 0; several clipped epochs (``norml.outer_epochs``) did worse here. ``full_obs`` is the earlier setup (the full sensed state, one episode per rollout,
 reward 1 on every step), which the committed ``results/cartpole_cpu*`` runs used. ``quick`` is a
 small run of ``paper``.
 """
@@ -61,8 +62,10 @@ PAPER = ExperimentConfig(
 
 PRESETS = {
     "paper": PAPER,
-    "clipped": dataclasses.replace(
-        PAPER, out=Path("runs/cartpole_clipped"), norml=dataclasses.replace(REFERENCE_NORML, outer_epochs=5)
+    "tuned": dataclasses.replace(
+        PAPER,
+        out=Path("runs/cartpole_tuned"),
+        norml=dataclasses.replace(REFERENCE_NORML, lr_schedule="constant"),
     ),
     "full_obs": dataclasses.replace(
         PAPER, out=Path("runs/cartpole_full_obs"), env=CartpoleEnv(), norml=CARTPOLE_NORML
