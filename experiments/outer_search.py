@@ -39,7 +39,7 @@ SCALES: dict[str, tuple[str, ...]] = {
     "walker": (
         "--preset",
         "h200",
-        "--env.n-target-tasks",
+        "--env.num-target-tasks",
         "20",
         "--eval.n-seeds",
         "2",
