@@ -21,6 +21,7 @@ import jax
 import numpy as np
 from scipy import stats as scipy_stats
 
+from mwcnp_jax.convergence import convergence_lines, convergence_summary
 from mwcnp_jax.io import atomic_write_bytes
 
 TABLE_METHODS = ("MWCNP", "NORML-1", "ORACLE", "PRE", "OFFSET", "DATA")
@@ -241,7 +242,26 @@ def results_record(env, spec, evaluations: dict, cnp_history: list, meta_history
         "physics": physics_summary(evaluations, meta_history),
     }
     record["paired"] = paired_rows(record)
+    record["convergence"] = convergence_summary(meta_history)
     return record
+
+
+def offset_pre_texts(record: dict) -> list[str]:
+    """``OFFSET - PRE`` of every setting of a results record that has both rows, formatted as
+    :func:`format_paired` (with the interval over training seeds where there are several)."""
+    rows = {(row["setting"], row["method"]): row for row in record["rows"]}
+    texts = []
+    for setting in dict.fromkeys(row["setting"] for row in record["rows"]):
+        if (setting, "OFFSET") not in rows or (setting, "PRE") not in rows:
+            continue
+        offset, pre = rows[setting, "OFFSET"], rows[setting, "PRE"]
+        paired = paired_difference(offset["per_task"], pre["per_task"], record["metric"])
+        if offset.get("per_train_seed_mean") and pre.get("per_train_seed_mean"):
+            paired["train_seed_ci95"] = mean_ci95(
+                np.subtract(offset["per_train_seed_mean"], pre["per_train_seed_mean"])
+            )
+        texts.append(format_paired(f"OFFSET - PRE ({setting})", paired))
+    return texts
 
 
 def paired_lines(paired: list[dict]) -> list[str]:
@@ -302,6 +322,7 @@ def markdown_table(record: dict, spec) -> str:
             f"per-task mean absolute gap {np.abs(real - imagined).mean():.1f})",
         ]
     lines += paired_lines(record.get("paired", []))
+    lines += convergence_lines(record.get("convergence"), offset_pre_texts(record))
     diverged_rows = [r for r in record["rows"] if r.get("diverged_steps")]
     if diverged_rows:
         lines += [

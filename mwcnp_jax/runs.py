@@ -108,14 +108,16 @@ def config_from_record(record: dict, spec) -> Any:
     return ExperimentConfig(**top, **nested, spec=spec)
 
 
-def load_run(path: str | Path) -> Run:
+def load_run(path: str | Path, env_overrides: dict | None = None) -> Run:
     """The env, config, meta-policy parameters, CNP and normaliser of the finished run in ``path``
-    (its ``config.json`` and ``checkpoints/``); pure pytrees, ready to ``jit``."""
+    (its ``config.json`` and ``checkpoints/``); pure pytrees, ready to ``jit``. ``env_overrides``
+    replaces fields of the ``env`` section before the env is built (``{"backend": "auto"}``: the
+    Walker's physics engine; ``config`` keeps the file's values)."""
     from mwcnp_jax.pipeline import load_finished_checkpoints  # pipeline imports this package's parts
 
     path = Path(path)
     config = read_json(path / "config.json", "run config")
-    sections = config_sections(config)
+    sections = config_sections({**config, "env": {**config["env"], **(env_overrides or {})}})
     env, norml, cnp_cfg = sections["env"], sections["norml"], sections["cnp"]
     seeds = run_seeds(config)
     n_chunks = {

@@ -117,6 +117,11 @@ class Environment(abc.ABC):
         if self.n_tasks <= len(self.target_task_ids):
             raise ValueError(f"env has {self.n_tasks} tasks: none left for meta-training")
 
+    def nominal_observation(self) -> jax.Array | None:
+        """The observation ``[obs_dim]`` of the state a controller holds (the cart-pole's upright
+        state), where a policy's local gains are read; None for an environment without one."""
+        return None
+
     @abc.abstractmethod
     def describe_tasks(self, params: PyTree) -> jax.Array:
         """A scalar per task for plots and diagnostics (never read by a model) -> [n]."""

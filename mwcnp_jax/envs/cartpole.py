@@ -201,5 +201,10 @@ class CartpoleEnv(Environment):
         position, angle = sensed_positions(next_obs, self.observation)
         return (jnp.abs(position) >= X_LIMIT) | (jnp.abs(angle) >= angle_bound)
 
+    def nominal_observation(self) -> jax.Array:
+        """The observation of the upright state at rest (all zero) with zero bias: ``[0, 0, 0, 0]``
+        for ``"full"`` and ``"scaled"``, ``[0, -1, 0, -1]`` for ``"reference"``."""
+        return self._observe(jnp.zeros(4, jnp.float32), CartpoleParams(bias=jnp.zeros((), jnp.float32)))
+
     def describe_tasks(self, params: CartpoleParams) -> jax.Array:
         return jnp.degrees(params.bias)
