@@ -199,7 +199,7 @@ def _resolved_better(paired: dict, metric: str) -> bool:
 
 def probe_markdown(record: dict, run_label: str = "") -> str:
     """The probe record as Markdown: the table (policy x training seed, and the mean over seeds),
-    each seed's best policy against ``k = 1``, the verdict, and the local gains if any."""
+    every policy's paired difference to ``k = 1`` per seed, the verdict, and the local gains if any."""
     metric = record["metric"].replace("_", " ")
     seeds = record["train_seeds"]
     head = f"# Extrapolation probe{f' of {run_label}' if run_label else ''}: {metric}"
@@ -217,18 +217,15 @@ def probe_markdown(record: dict, run_label: str = "") -> str:
     for row in record["rows"]:
         cells = " | ".join(f"{v:.2f}" for v in row["per_train_seed"])
         lines.append(f"| {row['policy']} | {cells} | {row['mean']:.2f} |")
-    lines += ["", "Best policy per seed, against `k = 1` (paired over the tasks, 95% interval):"]
-    lower = lower_is_better(record["metric"])
+    lines += ["", "Against `k = 1`, per seed (paired over the tasks, 95% interval; resolved ones in bold):"]
     for seed in seeds:
-        versus = record["versus_k1"][str(seed)]
-        name = min(versus, key=lambda n: versus[n]["mean"] * (1 if lower else -1))
-        best = versus[name]
-        ci = best["ci95"]
-        ci_text = "" if ci is None else f" [{ci[0]:+.2f}, {ci[1]:+.2f}]"
-        if (best["mean"] < 0) != lower or best["mean"] == 0:
-            lines.append(f"- seed {seed}: `k = 1` (no other policy scores better)")
-        else:
-            lines.append(f"- seed {seed}: `{name}`, {best['mean']:+.2f}{ci_text} over `k = 1`")
+        parts = []
+        for name, paired in record["versus_k1"][str(seed)].items():
+            ci = paired["ci95"]
+            text = f"{name} {paired['mean']:+.2f}" + ("" if ci is None else f" [{ci[0]:+.2f}, {ci[1]:+.2f}]")
+            resolved = ci is not None and (ci[1] < 0 or ci[0] > 0)
+            parts.append(f"**{text}**" if resolved else text)
+        lines.append(f"- seed {seed}: " + "; ".join(parts))
     short = record["stopped_short"]
     lines += [
         "",
