@@ -113,8 +113,8 @@ def probe(
 
     ``initial``: :func:`initial_policies` of all the run's seeds (leaves ``[seeds, ...]``);
     ``seed_indices``: which of the run's training seeds to probe (indices into its seed axis);
-    ``metric``: the experiment's metric (a loss is minus the return). ``scales`` must contain 1
-    (the comparison's reference). The record holds ``rows`` (one per policy: ``per_task
+    ``metric``: the experiment's metric (a loss is minus the return). ``scales`` must differ and
+    contain 1 (the comparison's reference). The record holds ``rows`` (one per policy: ``per_task
     [seeds][tasks]``, ``per_train_seed [seeds]``, ``mean``), ``versus_k1`` (per seed, every other
     policy's paired difference to ``k = 1`` over the tasks, :func:`mwcnp_jax.report.paired_difference`),
     ``stopped_short`` (the seeds where some ``k > 1`` is better than ``k = 1`` with its 95%
@@ -122,6 +122,8 @@ def probe(
     """
     if 1.0 not in [float(k) for k in scales]:
         raise ValueError("the scales must include 1 (the meta-policy itself)")
+    if len(set(scales)) != len(scales):
+        raise ValueError(f"the scales must differ, got {' '.join(f'{k:g}' for k in scales)}")
     env, norml_cfg = run.env, run.norml
     seeds = [run_seeds(run.config)[i] for i in seed_indices]
     pick = lambda tree: jax.tree_util.tree_map(lambda x: x[np.asarray(seed_indices)], tree)

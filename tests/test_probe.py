@@ -156,6 +156,8 @@ def test_probe_of_a_cartpole_run_scores_every_policy_and_reads_its_gains():
     assert np.allclose(gains[0], local_gains(env, cfg, seed_1, env.nominal_observation()), atol=1e-6)
     with pytest.raises(ValueError, match="include 1"):
         probe(run, "post_update_return", initial, [0], (1.5, 2.0))
+    with pytest.raises(ValueError, match="must differ"):
+        probe(run, "post_update_return", initial, [0], (1.0, 2.0, 2.0))
 
 
 def test_probe_command_on_a_finished_run_writes_its_table(frozen_run, capsys):
