@@ -69,6 +69,8 @@ def main(argv: Sequence[str] | None = None) -> None:
     def run_probe() -> None:
         import jax
 
+        from mwcnp_jax import provenance
+        from mwcnp_jax.pipeline import physics_backend
         from mwcnp_jax.probe import initial_policies, probe, probe_markdown
         from mwcnp_jax.runs import load_run
 
@@ -86,6 +88,8 @@ def main(argv: Sequence[str] | None = None) -> None:
             jax.random.PRNGKey(args.key),
         )
         result["run"] = str(args.run)
+        result["physics_backend"] = physics_backend(run.env)  # None for a single-engine env
+        result["git"] = provenance.git_commit()
         result["command"] = "python -m experiments.probe " + " ".join(argv_text(args))
         text = probe_markdown(result, str(args.run))
         out = args.run / "probe"

@@ -211,7 +211,8 @@ def probe_markdown(record: dict, run_label: str = "") -> str:
         f"Policies `theta_0 + k (theta - theta_0)` and `theta + e`, unadapted, on target tasks "
         f"{', '.join(map(str, record['target_task_ids']))}, {record['n_rollouts']} real rollouts each "
         f"(the same keys for every policy); {'lower' if lower_is_better(record['metric']) else 'higher'} "
-        "is better. `k = 1` is PRE.",
+        "is better. `k = 1` is PRE."
+        + (f" Physics engine: {record['physics_backend']}." if record.get("physics_backend") else ""),
         "",
         "| policy | " + " | ".join(f"seed {s}" for s in seeds) + " | mean over seeds |",
         "|---|" + "---|" * (len(seeds) + 1),
