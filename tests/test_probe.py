@@ -64,6 +64,21 @@ def frozen_run(tmp_path_factory):
     return out
 
 
+@pytest.fixture(scope="module")
+def moving_run(tmp_path_factory):
+    """The same tiny run at the quick preset's outer rate: theta moves away from theta_0."""
+    out = tmp_path_factory.mktemp("probe") / "moving"
+    point.main(
+        [
+            *FROZEN[: FROZEN.index("--norml.outer-lr")],
+            *FROZEN[FROZEN.index("--norml.outer-lr") + 2 :],
+            "--out",
+            str(out),
+        ]
+    )
+    return out
+
+
 def _close(a, b, atol=1e-6):
     return all(
         jax.tree_util.tree_leaves(jax.tree_util.tree_map(lambda x, y: np.allclose(x, y, atol=atol), a, b))
@@ -78,6 +93,28 @@ def test_rebuilt_theta_0_is_what_meta_training_started_from(frozen_run):
     # the check can fail: another training seed, or another PRNG, gives other parameters
     assert not _close(_rebuilt(run, "rbg", (4, 5)), run.meta_params.policy)
     assert not _close(_rebuilt(run, "threefry2x32", (3, 4)), run.meta_params.policy)
+
+
+def test_rebuilt_theta_0_gives_the_logged_distances_moved(moving_run):
+    """``moved_rms`` / ``moved_max`` of each seed's last logged row are theta - theta_0 with the
+    theta_0 meta-training used; the rebuilt one gives the same, and results.md shows them."""
+    run = load_run(moving_run)
+    initial = _rebuilt(run, "rbg", (3, 4))
+    rows = [json.loads(line) for line in (moving_run / "logs" / "meta_train.jsonl").read_text().splitlines()]
+    last = {r["seed"]: r for r in rows if r.get("iteration") == 1}
+    from mwcnp_jax.diagnostics import flat_groups
+
+    moved = flat_groups(jax.tree_util.tree_map(np.subtract, run.meta_params.policy, initial), batch_dims=1)
+    assert set(moved) == {"layer_0", "layer_1", "layer_2", "log_std"}
+    for i, seed in enumerate((3, 4)):
+        for group, values in moved.items():
+            rms, top = np.sqrt(np.mean(values[i] ** 2)), np.max(np.abs(values[i]))
+            assert rms > 1e-4
+            assert np.isclose(rms, last[seed][f"moved_rms/{group}"], rtol=1e-4)
+            assert np.isclose(top, last[seed][f"moved_max/{group}"], rtol=1e-4)
+    table = (moving_run / "results.md").read_text()
+    assert "Convergence (logs/meta_train.jsonl" in table and "seed 4 (iteration 1): layer_0" in table
+    assert "Offset: OFFSET - PRE (1-rollout)" in table
 
 
 def _rebuilt(run, prng_impl, seeds):
