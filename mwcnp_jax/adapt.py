@@ -27,7 +27,7 @@ from typing import ClassVar, Literal, NamedTuple, get_args
 import jax
 import jax.numpy as jnp
 
-from mwcnp_jax.cnp import CNP, CNPModel, ContextBatch
+from mwcnp_jax.cnp import CNP, CNPModel, ContextBatch, clip_to_support
 from mwcnp_jax.envs.base import Environment, PyTree
 from mwcnp_jax.norml import MetaParams, NormlConfig, apply_inner_step, inner_step, make_networks
 from mwcnp_jax.ranges import check_ranges
@@ -74,6 +74,11 @@ class EvalConfig:
     batch; with ``rbg`` (the experiments' default) they do, so a result is reproduced with the
     same value (earlier runs evaluated all target tasks in one call: 0)."""
 
+    imagination_clip: float = 0.0
+    """Imagined observations are clipped to the dataset's ``obs_mean +- imagination_clip *
+    obs_std`` (the CNP's normaliser), keeping imagined states within the data's support; 0: not
+    clipped (the paper)."""
+
     RANGES: ClassVar[dict[str, str]] = {
         "n_adaptation_rollouts": "[2, inf)",  # 1 real + at least one imagined
         "n_eval_rollouts": "(0, inf)",
@@ -81,6 +86,7 @@ class EvalConfig:
         "n_kept_imagined": "[0, inf)",
         "imagination_noise": "[0, inf)",
         "tasks_per_batch": "[0, inf)",
+        "imagination_clip": "[0, inf)",
     }
 
     def __post_init__(self):
@@ -170,9 +176,13 @@ class Evaluator:
         real = jax.vmap(lambda k: rollout(env, task_params, act, k))(jax.random.split(real_key, n))
         one_real = first_transitions(first_episode(jax.tree_util.tree_map(lambda x: x[:1], real)), n_context)
         latent = cnp.latent(cnp_model, as_context(one_real))
-        sample = lambda k, obs, action: cnp.sample_transition(
-            cnp_model, latent, k, obs, action, self.eval_cfg.imagination_noise
-        )
+
+        def sample(k, obs, action):
+            next_obs, done = cnp.sample_transition(
+                cnp_model, latent, k, obs, action, self.eval_cfg.imagination_noise
+            )
+            return clip_to_support(cnp_model, next_obs, self.eval_cfg.imagination_clip), done
+
         initial_obs = one_real.obs[0, 0]
         imagined = jax.vmap(lambda k: imagined_rollout(env, sample, act, k, initial_obs))(
             jax.random.split(imagine_key, n - 1)

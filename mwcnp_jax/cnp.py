@@ -160,6 +160,14 @@ def fit_normalizer(obs: np.ndarray, action: np.ndarray, next_obs: np.ndarray, ma
     return Normalizer(*map(as_jnp, (obs_mean, obs_std, action_mean, action_std, delta_mean, delta_std)))
 
 
+def clip_to_support(model: CNPModel, obs: jax.Array, n_std: float | jax.Array) -> jax.Array:
+    """``obs [..., obs_dim]`` clipped to ``obs_mean +- n_std * obs_std`` of the dataset (``n_std``
+    0 or less: unchanged)."""
+    norm = model.normalizer
+    low, high = norm.obs_mean - n_std * norm.obs_std, norm.obs_mean + n_std * norm.obs_std
+    return jnp.where(n_std > 0, jnp.clip(obs, low, high), obs)
+
+
 @dataclasses.dataclass(frozen=True)
 class CNP:
     """The MW-CNP functions for one environment's dimensions; all pure, none jitted."""
