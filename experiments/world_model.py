@@ -137,6 +137,17 @@ def _floats(values) -> list:
     return [None if not np.isfinite(v) else round(float(v), 6) for v in values]
 
 
+def held_out_coverage(z: np.ndarray, valid: np.ndarray, keep: np.ndarray) -> dict | None:
+    """The 95% scale fitted on the even-numbered target tasks (axis 1 of ``z [seeds, tasks, ...]``)
+    and the coverage of the odd-numbered ones with the predicted std so scaled (None for one task)."""
+    from mwcnp_jax.world_model import coverage, fitted_noise_scale
+
+    if z.shape[1] < 2:
+        return None
+    scale = fitted_noise_scale(z[:, ::2], valid[:, ::2], keep)
+    return {"scale": scale, **coverage(z[:, 1::2] / scale, valid[:, 1::2], keep)}
+
+
 def summarise(measures, run, ids, ks, noises, context, args) -> dict:
     """The report's record (JSON-ready)."""
     from mwcnp_jax.world_model import coverage, fitted_noise_scale, group_errors, obs_groups
@@ -193,6 +204,7 @@ def summarise(measures, run, ids, ks, noises, context, args) -> dict:
         "fitted_noise_scale": {
             name: fitted_noise_scale(measures.z, valid, keep, name) for name in ("68%", "95%")
         },
+        "held_out_coverage_at_fitted_scale": held_out_coverage(measures.z, valid, keep),
         "episode_length": {
             "real": {
                 "mean": float(real.mean()),
@@ -252,6 +264,14 @@ def markdown(record: dict) -> str:
     lines += [
         "",
         f"Noise scale that makes the one-step intervals exact: {fitted['95%']:.3f} (95%), {fitted['68%']:.3f} (68%).",
+    ]
+    held_out = record["held_out_coverage_at_fitted_scale"]
+    if held_out:
+        lines.append(
+            f"The 95% scale fitted on the even-numbered target tasks, {held_out['scale']:.3f}, covers "
+            f"{100 * held_out['68%']:.1f}% (68%) and {100 * held_out['95%']:.1f}% (95%) of the odd-numbered ones."
+        )
+    lines += [
         "",
         f"Episode length: real {lengths['real']['mean']:.1f} (median {lengths['real']['median']:.0f}).",
         "",

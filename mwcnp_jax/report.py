@@ -318,7 +318,8 @@ def markdown_table(record: dict, spec) -> str:
         lines += [
             "",
             f"Episode length under the meta-policy ({setting}): real {real.mean():.1f}, "
-            f"hallucinated {imagined.mean():.1f} (mean over target tasks; "
+            f"hallucinated {imagined.mean():.1f} (mean over target tasks; hallucinated / real "
+            f"{imagined.mean() / max(real.mean(), 1e-9):.2f}; "
             f"per-task mean absolute gap {np.abs(real - imagined).mean():.1f})",
         ]
     lines += paired_lines(record.get("paired", []))

@@ -121,6 +121,7 @@ def test_the_command_writes_the_report_of_a_finished_run(tiny_run, capsys):
     assert record["ks"] == [1, 5, 10]  # 20 and 100 capped at the point agent's horizon 10
     assert record["open_loop_samples"] == [2 * 2 * 10, 2 * 2 * 6, 2 * 2 * 1]  # tasks x rollouts x starts
     assert all(0 <= c <= 1 for group in record["coverage"].values() for c in group.values())
+    assert record["held_out_coverage_at_fitted_scale"]["scale"] > 0  # fitted on task 0, tested on 1
     assert record["episode_length"]["real"]["mean"] == 10  # no early end in the point task
     assert set(record["episode_length"]["imagined"]) == {"1", "0"}
     assert "| position |" in printed and printed.strip().endswith(str(out.resolve()))
