@@ -62,6 +62,11 @@ def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
     )
     parser.add_argument("--tasks-per-batch", type=int, default=5, help="target tasks per compiled call")
     parser.add_argument("--seed", type=int, default=0, help="seed of the report's random draws")
+    parser.add_argument(
+        "--backend",
+        default=None,
+        help="the Walker's physics engine (env.backend), e.g. mujoco for a run trained on warp",
+    )
     parser.add_argument("--out", type=Path, default=None, help="report folder (default RUN/world_model)")
     args = parser.parse_args(argv)
     for name in ("tasks", "rollouts", "context", "stride", "tasks_per_batch"):
@@ -366,14 +371,37 @@ def machine() -> str:
     return f"{jax.devices()[0].platform} ({cpu_name()}, {os.cpu_count()} cores), jax {jax.__version__}"
 
 
+def open_run(path: Path, config: dict, backend: str | None):
+    """:func:`mwcnp_jax.runs.load_run` of ``path`` (its ``config.json`` read as ``config``),
+    with the Walker's physics engine ``env.backend`` replaced by ``backend`` where given (the
+    same trained models, stepped by another engine)."""
+    from mwcnp_jax.cnp import CNP
+    from mwcnp_jax.pipeline import load_finished_checkpoints
+    from mwcnp_jax.runs import Run, config_sections, run_seeds
+
+    if backend is not None:
+        config = {**config, "env": {**config["env"], "backend": backend}}
+    sections = config_sections(config)
+    env, norml, cnp_cfg = sections["env"], sections["norml"], sections["cnp"]
+    n_chunks = {
+        "meta.ckpt": norml.n_iterations // config["meta_chunk_iterations"],
+        "cnp.ckpt": cnp_cfg.n_steps // cnp_cfg.steps_per_chunk,
+    }
+    meta_params, model, _, _ = load_finished_checkpoints(
+        path, env, norml, cnp_cfg, run_seeds(config), n_chunks
+    )
+    return Run(
+        env, config, norml, meta_params, CNP(env.obs_dim, env.act_dim, cnp_cfg), model, model.normalizer
+    )
+
+
 def report(args: argparse.Namespace, command: str) -> Path:
     from mwcnp_jax.io import read_json
-    from mwcnp_jax.runs import load_run
     from mwcnp_jax.world_model import K_STEPS
 
     config = read_json(args.run / "config.json", "run config")
     with default_prng(config.get("prng_impl", "threefry2x32")):
-        run = load_run(args.run)
+        run = open_run(args.run, config, args.backend)
         horizon = run.env.horizon
         ks = tuple(sorted({min(k, horizon) for k in K_STEPS}))
         base_noise = float(config.get("eval", {}).get("imagination_noise", 1.0))
