@@ -139,3 +139,11 @@ def test_bad_input_ends_with_one_line(argv, code, message, capsys):
         world_model_cli.main(argv)
     assert exit_.value.code == code
     assert capsys.readouterr().err.strip().splitlines()[-1].endswith(message)
+
+
+def test_the_evaluation_clips_imagined_observations_only_when_asked():
+    from mwcnp_jax.adapt import EvalConfig
+
+    assert EvalConfig().imagination_clip == 0.0  # the paper's imagination: not clipped
+    with pytest.raises(ValueError, match="imagination_clip"):
+        EvalConfig(imagination_clip=-1.0)
