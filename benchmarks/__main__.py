@@ -9,6 +9,7 @@ import traceback
 from benchmarks import BENCHMARKS, common
 
 
+@common.entry_point
 def main() -> int:
     p = common.parser("Run every benchmark (or those named with --only); see benchmarks/RESULTS.md.")
     p.add_argument(

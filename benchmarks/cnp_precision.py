@@ -48,6 +48,7 @@ def train(run: Path, cnp_cfg, env, norml, seeds: tuple[int, ...], dtype: str) ->
     }
 
 
+@common.entry_point
 def main(argv=None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("run", type=Path, help="a finished run folder with its dataset/")

@@ -14,6 +14,7 @@ from typing import Any
 
 import jax
 
+from experiments.cli import entry_point
 from mwcnp_jax import provenance
 from mwcnp_jax.provenance import command
 
@@ -122,6 +123,7 @@ def write_record(out_dir: Path, name: str, record: dict, quick: bool) -> Path:
     return path
 
 
+@entry_point
 def main(run: Callable[[bool, Path], Any], description: str) -> None:
     """The command line of one benchmark module: ``--quick`` and ``--out``, then ``run``."""
     args = parser(description).parse_args()

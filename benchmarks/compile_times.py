@@ -117,6 +117,7 @@ def run(quick: bool = False, out=common.DEFAULT_OUT, repeats: int | None = None)
     return record
 
 
+@common.entry_point
 def main() -> None:
     p = common.parser(__doc__.splitlines()[0])
     p.add_argument("--repeats", type=int, default=None, help="measurements per entry point")

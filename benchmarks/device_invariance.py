@@ -13,6 +13,7 @@ import dataclasses
 import jax
 import numpy as np
 
+from experiments.cli import entry_point
 from mwcnp_jax.envs.point import PointEnv
 from mwcnp_jax.norml import REFERENCE_CONFIGS, MetaTrainer
 from mwcnp_jax.sharding import batch_mesh
@@ -31,6 +32,7 @@ def max_diff(a, b) -> float:
     return float(np.max(np.abs(np.asarray(a, np.float64) - np.asarray(b, np.float64))))
 
 
+@entry_point
 def main() -> None:
     parser = argparse.ArgumentParser(prog="python -m benchmarks.device_invariance")
     parser.add_argument("--prng-impl", default="threefry2x32")

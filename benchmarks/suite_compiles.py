@@ -140,6 +140,7 @@ def run(quick: bool, out: Path, pytest_args: list[str] | None = None) -> dict:
     return record
 
 
+@common.entry_point
 def main() -> None:
     argv = sys.argv[1:]
     split = argv.index("--") if "--" in argv else len(argv)

@@ -296,6 +296,7 @@ def add_distinct(parser: argparse.ArgumentParser) -> None:
     )
 
 
+@common.entry_point
 def main(argv=None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--quick", action="store_true", help="small smoke run")

@@ -87,6 +87,7 @@ def variants(pool, n: int, distinct: int | None) -> tuple[dict, int]:
     }, len({id(m) for m in bare.models})
 
 
+@common.entry_point
 def main(argv=None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--tasks", type=int, default=1000, help="environments (default 1000)")

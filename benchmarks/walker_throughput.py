@@ -157,6 +157,7 @@ def print_row(row: dict) -> None:
     )
 
 
+@common.entry_point
 def main(argv=None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--quick", action="store_true", help="small smoke run")

@@ -5,9 +5,10 @@ from __future__ import annotations
 import importlib
 import sys
 
-from experiments.cli import EXPERIMENTS, fail
+from experiments.cli import EXPERIMENTS, entry_point, fail
 
 
+@entry_point
 def main(argv=None) -> None:
     argv = list(sys.argv[1:] if argv is None else argv)
     if not argv or argv[0].startswith("-"):

@@ -1,13 +1,19 @@
 """The command line shared by every experiment: ``--preset NAME`` picks a config, then tyro
 generates the remaining flags from :class:`mwcnp_jax.config.ExperimentConfig`, with the preset's
 values as defaults. Errors in the input end with one line on stderr and exit status 2 (usage) or
-1 (run)."""
+1 (run).
+
+:func:`entry_point` is the boundary of every tool's ``main`` (the experiments, report, compare,
+render, the Walker tools, the benchmarks): a backend that does not start, a precision setting
+mwcnp_jax does not run in, and every error the library raises (:class:`mwcnp_jax.errors.MwcnpError`,
+``ValueError``, ``OSError``) end in one ``error:`` line and a non-zero exit."""
 
 from __future__ import annotations
 
 import argparse
 import contextlib
 import dataclasses
+import functools
 import io
 import shlex
 import sys
@@ -18,11 +24,10 @@ from typing import Annotated, Literal
 import tyro
 
 from mwcnp_jax.config import ExperimentConfig
-from mwcnp_jax.io import FileFormatError
-from mwcnp_jax.memory import MemoryBudgetError
+from mwcnp_jax.errors import MwcnpError
 from mwcnp_jax.norml import with_reference_algorithm
-from mwcnp_jax.pipeline import EvaluationShareStored, NumericalFaultError, RunFolderError, run_experiment
-from mwcnp_jax.sharding import DeviceError
+from mwcnp_jax.pipeline import EvaluationShareStored, run_experiment
+from mwcnp_jax.sharding import backend_failure, check_precision
 
 EXPERIMENTS = ("point", "cartpole", "walker")
 """The experiments, by environment name: each is the module ``experiments.<name>``, with its
@@ -171,27 +176,58 @@ def default_prng(impl: str):
         jax.config.update("jax_default_prng_impl", previous_impl)
 
 
-def run_main(cfg, run: Callable[[], object]) -> None:
-    """Run an experiment under ``cfg.prng_impl``, turning expected failures into one-line errors."""
+@contextlib.contextmanager
+def boundary():
+    """The block's failures as one ``error:`` line on stderr and a non-zero exit (``fail``).
+
+    Refused before the block runs: JAX in 64-bit mode (``JAX_ENABLE_X64``). Turned into one line:
+    every :class:`~mwcnp_jax.errors.MwcnpError` and ``ValueError`` (its message), an ``OSError``
+    (its reason and file), Ctrl-C (exit 130), and any other exception raised while no JAX backend
+    can start (the backend's failure: jax reports some as a bare ``AssertionError``). An
+    :class:`~mwcnp_jax.pipeline.EvaluationShareStored` ends the block with a ``stopped:`` line
+    and exit 0. ``SystemExit`` passes through; any other exception is re-raised as it is."""
     try:
-        with default_prng(cfg.prng_impl):
-            run()
-    except (
-        RunFolderError,
-        FileFormatError,
-        NumericalFaultError,
-        DeviceError,
-        MemoryBudgetError,
-        ValueError,
-    ) as err:
-        fail(str(err))
-    except OSError as err:
-        fail(f"{err.strerror or err}: {getattr(err, 'filename', '') or ''}".rstrip(": "))
+        check_precision()
+        yield
+    except SystemExit:
+        raise
     except EvaluationShareStored as stopped:  # done as asked: the other shares finish the run
         close_progress_bars()
         print(f"stopped: {stopped}", file=sys.stderr, flush=True)
     except KeyboardInterrupt:
         fail("interrupted; run the same command again to resume", status=130)
+    except (MwcnpError, ValueError) as err:
+        fail(one_line(str(err)) or type(err).__name__)
+    except OSError as err:
+        fail(f"{err.strerror or err}: {getattr(err, 'filename', '') or ''}".rstrip(": "))
+    except Exception:
+        failure = backend_failure()
+        if failure is None:
+            raise
+        fail(str(failure))
+
+
+def one_line(message: str) -> str:
+    """``message`` with its lines joined by spaces."""
+    return " ".join(line.strip() for line in message.splitlines() if line.strip())
+
+
+def entry_point(main: Callable[..., object]) -> Callable[..., object]:
+    """``main`` (a tool's command-line entry point) run inside :func:`boundary`."""
+
+    @functools.wraps(main)
+    def guarded(*args, **kwargs):
+        with boundary():
+            return main(*args, **kwargs)
+        return None  # the boundary ended a stopped run without an exit
+
+    return guarded
+
+
+def run_main(cfg, run: Callable[[], object]) -> None:
+    """Run an experiment under ``cfg.prng_impl`` inside :func:`boundary`."""
+    with boundary(), default_prng(cfg.prng_impl):
+        run()
 
 
 def experiment_main(
@@ -200,6 +236,7 @@ def experiment_main(
     """The command-line entry point of an experiment: ``main(argv)`` parses ``argv`` (default
     ``sys.argv[1:]``) against ``presets`` and runs the chosen config."""
 
+    @entry_point
     def main(argv: Sequence[str] | None = None) -> None:
         argv = list(sys.argv[1:] if argv is None else argv)
         cfg = parse_config(presets, argv, prog)

@@ -17,7 +17,7 @@ import sys
 from collections.abc import Sequence
 from pathlib import Path
 
-from experiments.cli import EXPERIMENTS, fail
+from experiments.cli import EXPERIMENTS, entry_point, fail
 from mwcnp_jax.io import FileFormatError, read_json
 from mwcnp_jax.pipeline import stored_evaluation
 from mwcnp_jax.report import (
@@ -88,6 +88,7 @@ def compare(run_a: Path, run_b: Path) -> list[str]:
     return lines
 
 
+@entry_point
 def main(argv: Sequence[str] | None = None) -> None:
     parser = argparse.ArgumentParser(
         prog="python -m experiments.compare", description=__doc__.split("\n\n")[1]

@@ -174,6 +174,12 @@ def render(
 
 
 def main(argv: Sequence[str] | None = None) -> None:
+    from experiments.cli import entry_point
+
+    entry_point(_main)(argv)
+
+
+def _main(argv: Sequence[str] | None) -> None:
     from experiments.cli import fail, run_config, run_main, split_tool_argv
     from experiments.walker import PRESETS
 
@@ -195,6 +201,8 @@ def main(argv: Sequence[str] | None = None) -> None:
     if args.size < 16 or args.every < 1 or args.max_frames < 1 or args.noise < 0:
         parser.error("--size must be at least 16, --every and --max-frames positive, --noise non-negative")
     cfg = run_config(PRESETS, args.run, walker_flags, prog="python -m experiments.walker")
+    if cfg.env.name != "walker":
+        fail(f"{args.run} is a {cfg.env.name} run; render draws Walker runs only")
     if not 0 <= args.task < cfg.env.num_target_tasks:
         parser.error(f"--task must be in [0, {cfg.env.num_target_tasks}), got {args.task}")
     cfg = dataclasses.replace(cfg, out=args.run / "videos")  # load_trained refuses out == run

@@ -16,10 +16,11 @@ import sys
 from collections.abc import Sequence
 from pathlib import Path
 
-from experiments.cli import default_prng, fail
+from experiments.cli import default_prng, entry_point, fail
 from mwcnp_jax.envs.base import Environment
 from mwcnp_jax.io import FileFormatError, atomic_write_text, read_json
 from mwcnp_jax.runs import env_from_record
+from mwcnp_jax.schemas import RESULTS, check
 
 
 def experiment_spec(env_name: str):
@@ -37,10 +38,36 @@ def read_finished(run: Path) -> tuple[Environment, str, dict]:
     implementation and the ``results.json`` record of the finished run in ``run``."""
     config = read_json(run / "config.json", "run config")
     record = read_json(run / "results.json", "results")
-    finished = {"env", "metric", "rows", "target_task_ids"} <= record.keys()
-    if not finished or not {"env", "prng_impl"} <= config.keys():
+    finished = isinstance(record, dict) and {"env", "metric", "rows", "target_task_ids"} <= record.keys()
+    if not finished or not isinstance(config, dict) or not {"env", "prng_impl"} <= config.keys():
         raise FileFormatError(f"{run} does not hold a finished run (config.json and results.json)")
-    return env_from_record(config["env"]), config["prng_impl"], record
+    check(record, RESULTS, f"results {run / 'results.json'}")
+    try:
+        env = env_from_record(config["env"])
+    except (KeyError, TypeError) as err:
+        raise FileFormatError(
+            f"run config {run / 'config.json'}: its env section is not an environment's ({err})"
+        ) from None
+    check_results_tasks(record, tuple(env.target_task_ids), run / "results.json")
+    return env, config["prng_impl"], record
+
+
+def check_results_tasks(record: dict, target_task_ids: tuple[int, ...], path: Path) -> None:
+    """Refuse (``FileFormatError`` naming ``path``) a results ``record`` whose target tasks are
+    not ``target_task_ids`` (those of its run's config) or whose rows hold another number of
+    per-task values than it has target tasks."""
+    ids = [int(i) for i in record["target_task_ids"]]
+    if ids != list(target_task_ids):
+        raise FileFormatError(
+            f"results {path}: its {len(ids)} target tasks are not the {len(target_task_ids)} "
+            "of its run's config.json (results of another config?)"
+        )
+    for row in record["rows"]:
+        if len(row["per_task"]) != len(ids):
+            raise FileFormatError(
+                f"results {path}: row {row['setting']} {row['method']} holds {len(row['per_task'])} "
+                f"per-task values for {len(ids)} target tasks"
+            )
 
 
 def redraw(run: Path, env: Environment, spec, prng_impl: str, record: dict) -> list[str]:
@@ -75,6 +102,7 @@ def rewrite_table(run: Path, spec, record: dict, paired: list[dict], version: st
     return path
 
 
+@entry_point
 def main(argv: Sequence[str] | None = None) -> None:
     parser = argparse.ArgumentParser(
         prog="python -m experiments.report", description=__doc__.split("\n\n")[1]
@@ -98,6 +126,10 @@ def main(argv: Sequence[str] | None = None) -> None:
             table = rewrite_table(run, spec, record, paired, version) if args.table else None
         except (FileFormatError, ValueError, TypeError) as err:
             fail(f"{run}: {err}")
+        except OSError as err:  # a read-only run folder, a full disk
+            fail(
+                f"{run}: cannot write {getattr(err, 'filename', None) or 'its files'} ({err.strerror or err})"
+            )
         print(f"{run / 'figures'}: {', '.join(drawn)}")
         print("\n".join(line for line in report.paired_lines(paired) if line))
         if table is not None:

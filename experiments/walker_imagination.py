@@ -26,7 +26,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from experiments.cli import run_config, run_main, split_tool_argv
+from experiments.cli import entry_point, fail, run_config, run_main, split_tool_argv
 from experiments.walker import PRESETS
 from mwcnp_jax.adapt import Evaluator
 from mwcnp_jax.cnp import CNP
@@ -101,6 +101,7 @@ def report_lines(result: dict) -> list[str]:
     return lines
 
 
+@entry_point
 def main(argv: Sequence[str] | None = None) -> None:
     own, walker_flags = split_tool_argv(argv)
     parser = argparse.ArgumentParser(
@@ -114,6 +115,8 @@ def main(argv: Sequence[str] | None = None) -> None:
     if args.tasks <= 0 or args.rollouts < 2 or args.noise < 0:
         parser.error("--tasks must be positive, --rollouts at least 2 and --noise non-negative")
     cfg = run_config(PRESETS, args.run, walker_flags, prog="python -m experiments.walker")
+    if cfg.env.name != "walker":
+        fail(f"{args.run} is a {cfg.env.name} run; walker_imagination reads Walker runs only")
     cfg = dataclasses.replace(cfg, out=args.run / "imagination_diagnostics")  # never written
     run_main(
         cfg,

@@ -28,6 +28,8 @@ from pathlib import Path
 
 import numpy as np
 
+from experiments.cli import entry_point
+
 SEARCH_SCALE = (
     "--preset",
     "h200",
@@ -144,6 +146,7 @@ def summary_table(out: Path) -> str:
     return "\n".join(lines) + "\n"
 
 
+@entry_point
 def main(argv: Sequence[str] | None = None) -> None:
     parser = argparse.ArgumentParser(
         prog="python -m experiments.walker_search", description=__doc__.split("\n")[0]

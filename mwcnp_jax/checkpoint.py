@@ -1,8 +1,10 @@
 """Checkpoints of any pytree: flax's msgpack serialisation, a checksum, atomic replacement.
 
 A checkpoint file is a msgpack map ``{"format", "version", "meta", "sha256", "payload"}``, with
-``payload = flax.serialization.to_bytes(tree)``. Loading needs a target tree of the same structure
-(``from_bytes`` restores into it) and refuses a truncated, corrupted or foreign file by name.
+``payload = flax.serialization.to_bytes(tree)`` and ``meta`` a JSON text; ``sha256`` covers both
+(:func:`checksum`; files of version 1 covered the payload alone and are still read). Loading needs
+a target tree of the same structure (``from_bytes`` restores into it) and refuses a truncated,
+corrupted, edited or foreign file by name.
 """
 
 from __future__ import annotations
@@ -18,16 +20,27 @@ from flax import serialization
 from mwcnp_jax.io import FileFormatError, atomic_write_bytes, sha256_bytes
 
 FORMAT = "mwcnp-checkpoint"
-VERSION = 1
+VERSION = 2
+READABLE_VERSIONS = (1, 2)
+
+
+def checksum(version: int, meta_text: str, payload: bytes) -> str:
+    """The ``sha256`` a checkpoint of ``version`` carries: of the metadata's UTF-8 bytes (their
+    length first, as 8 bytes) and the payload; version 1's of the payload alone."""
+    if version == 1:
+        return sha256_bytes(payload)
+    meta_bytes = meta_text.encode()
+    return sha256_bytes(len(meta_bytes).to_bytes(8, "little") + meta_bytes + payload)
 
 
 def save_checkpoint(path, tree: Any, meta: dict | None = None) -> None:
     payload = serialization.to_bytes(tree)
+    meta_text = json.dumps(meta or {})
     record = {
         "format": FORMAT,
         "version": VERSION,
-        "meta": json.dumps(meta or {}),
-        "sha256": sha256_bytes(payload),
+        "meta": meta_text,
+        "sha256": checksum(VERSION, meta_text, payload),
         "payload": payload,
     }
     atomic_write_bytes(path, serialization.msgpack_serialize(record))
@@ -43,13 +56,16 @@ def _read_record(path: Path) -> dict:
         raise FileFormatError(f"checkpoint {path} is truncated or corrupted (not msgpack)") from None
     if not isinstance(record, dict) or record.get("format") != FORMAT:
         raise FileFormatError(f"checkpoint {path} is not an mwcnp_jax checkpoint")
-    if record.get("version") != VERSION:
-        raise FileFormatError(
-            f"checkpoint {path} has format version {record.get('version')}, expected {VERSION}"
-        )
-    payload = record.get("payload", b"")
-    if not isinstance(payload, bytes) or sha256_bytes(payload) != record.get("sha256"):
-        raise FileFormatError(f"checkpoint {path} is corrupted (checksum mismatch)")
+    version = record.get("version")
+    if version not in READABLE_VERSIONS:
+        raise FileFormatError(f"checkpoint {path} has format version {version}, expected {VERSION}")
+    payload, meta_text = record.get("payload", b""), record.get("meta")
+    if (
+        not isinstance(payload, bytes)
+        or not isinstance(meta_text, str)
+        or checksum(version, meta_text, payload) != record.get("sha256")
+    ):
+        raise FileFormatError(f"checkpoint {path} is corrupted or edited (checksum mismatch)")
     try:
         meta = json.loads(record["meta"])
     except (KeyError, TypeError, json.JSONDecodeError):

@@ -21,6 +21,7 @@ import tyro
 from mwcnp_jax.adapt import EvalConfig
 from mwcnp_jax.cnp import CNPConfig
 from mwcnp_jax.envs.base import Environment
+from mwcnp_jax.errors import ConfigError
 from mwcnp_jax.norml import NormlConfig
 from mwcnp_jax.ranges import check_ranges
 
@@ -81,8 +82,11 @@ class ExperimentConfig(Generic[EnvT]):
     max_diverged_fraction: float = 1e-3
     """Fail the run (after writing its results, the affected rows flagged) when more than this
     share of the real steps of meta-training or of the evaluation had diverging physics."""
-    prng_impl: PrngImpl = "rbg"
-    """JAX PRNG for the run: rbg compiles several times faster than threefry on a CPU."""
+    prng_impl: PrngImpl = "threefry2x32"
+    """JAX PRNG for the run. ``threefry2x32`` (with ``jax_threefry_partitionable``) draws what
+    each key asks for whatever the batch or device count around it; ``rbg`` and ``unsafe_rbg``
+    compile faster but draw a vmapped batch from its first key, so their numbers change with
+    ``--eval.tasks-per-batch`` and with the device count."""
     reuse_training_from: Path | None = None
     """A finished run folder of this config (eval.* may differ): evaluate its meta-policy and CNP
     instead of training them."""
@@ -112,43 +116,43 @@ class ExperimentConfig(Generic[EnvT]):
         check_ranges(self, self.RANGES, "")
         share, of = self.eval_share
         if not 0 <= share < of:
-            raise ValueError(f"eval_share={share} {of}: needs 0 <= K < N (K N: the K-th of N shares)")
+            raise ConfigError(f"eval_share={share} {of}: needs 0 <= K < N (K N: the K-th of N shares)")
         if self.prng_impl not in typing.get_args(PrngImpl):
-            raise ValueError(
+            raise ConfigError(
                 f"unknown PRNG implementation {self.prng_impl!r}; "
                 f"choose one of {', '.join(typing.get_args(PrngImpl))}"
             )
         # settings that cannot work together, refused before any work is done
         batch_size = self.norml.logged_rollouts_per_batch * self.env.horizon
         if self.cnp.max_context > batch_size:
-            raise ValueError(
+            raise ConfigError(
                 f"cnp.max_context={self.cnp.max_context} exceeds the {batch_size} transitions "
                 "logged per task batch"
             )
         for setting in self.spec.settings:
             n = setting.n_context_transitions
             if n is not None and not 0 < n <= self.env.horizon:
-                raise ValueError(
+                raise ConfigError(
                     f"setting {setting.name} reads {n} transitions; the horizon is {self.env.horizon}"
                 )
         every, chunk = self.norml.log_every_iterations, self.meta_chunk_iterations
         if chunk % every and every % chunk:
-            raise ValueError(
+            raise ConfigError(
                 f"norml.log_every_iterations={every} must divide meta_chunk_iterations={chunk} "
                 "or be a multiple of it"
             )
         if self.norml.n_iterations < every:
-            raise ValueError(
+            raise ConfigError(
                 f"norml.log_every_iterations={every} exceeds norml.n_iterations="
                 f"{self.norml.n_iterations}: nothing would be logged"
             )
         if self.norml.n_iterations % self.meta_chunk_iterations:
-            raise ValueError(
+            raise ConfigError(
                 f"norml.n_iterations={self.norml.n_iterations} is not a multiple of "
                 f"meta_chunk_iterations={self.meta_chunk_iterations}"
             )
         if self.cnp.n_steps % self.cnp.steps_per_chunk:
-            raise ValueError(
+            raise ConfigError(
                 f"cnp.n_steps={self.cnp.n_steps} is not a multiple of "
                 f"cnp.steps_per_chunk={self.cnp.steps_per_chunk}"
             )

@@ -128,7 +128,8 @@ class DatasetWriter:
     """Appends shards to a dataset folder; resumable (``truncate`` drops shards past a point).
 
     ``log_every_iterations`` is recorded (the caller logs every k-th meta-iteration);
-    ``storage_dtype`` is the dtype the observations and actions are stored in.
+    ``storage_dtype`` is the dtype the observations and actions are stored in; ``extra_meta``
+    joins a new dataset's ``meta.json`` (a run records what made it there).
     """
 
     def __init__(
@@ -143,6 +144,7 @@ class DatasetWriter:
         seed: int,
         log_every_iterations: int = 1,
         storage_dtype: str = "float32",
+        extra_meta: dict | None = None,
     ):
         check_storage_dtype(storage_dtype)
         self.root = Path(root)
@@ -178,6 +180,7 @@ class DatasetWriter:
                 "n_transitions": 0,
                 "shards": [],
                 "complete": False,
+                **(extra_meta or {}),
             }
             self._write_meta()
 

@@ -10,8 +10,10 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
+from mwcnp_jax.errors import MwcnpError
 
-class FileFormatError(ValueError):
+
+class FileFormatError(MwcnpError, ValueError):
     """A file on disk is missing, truncated, corrupted or of another format."""
 
 

@@ -14,10 +14,12 @@ from typing import Any
 
 import jax
 
+from mwcnp_jax.errors import MwcnpError
+
 GIB = 2.0**30
 
 
-class MemoryBudgetError(RuntimeError):
+class MemoryBudgetError(MwcnpError, RuntimeError):
     """A compiled step needs more memory than the devices have free."""
 
 

@@ -41,6 +41,7 @@ from mwcnp_jax.cnp import CNP, CNPConfig, CNPTrainer, Normalizer, fit_normalizer
 from mwcnp_jax.config import ExperimentConfig, ExperimentSpec, Setting, Stage
 from mwcnp_jax.data import DatasetWriter, check_meta, load_dataset
 from mwcnp_jax.envs.base import Environment
+from mwcnp_jax.errors import MwcnpError
 from mwcnp_jax.io import FileFormatError, atomic_write_json, atomic_write_text, read_json, sha256_bytes
 from mwcnp_jax.memory import check_memory
 from mwcnp_jax.norml import MetaTrainer, NormlConfig
@@ -49,17 +50,17 @@ from mwcnp_jax.rollout import stack_trees
 from mwcnp_jax.run_folder import RunFolderError, RunFolderLock, check_output_path, claim_run_folder, clear_run
 from mwcnp_jax.runs import check_record_fields
 from mwcnp_jax.schemas import CHECKPOINT_META, check, config_schema, read_checked
-from mwcnp_jax.sharding import available_devices, batch_mesh, to_host
+from mwcnp_jax.sharding import available_devices, batch_mesh, check_precision, to_host
 
 log = logging.getLogger("mwcnp_jax")
 
 
-class EvaluationShareStored(Exception):
+class EvaluationShareStored(MwcnpError):
     """This process's share of the evaluation (``eval_share``) is stored; other shares' batches
     are missing, so the run stops here, unfinished by design."""
 
 
-class NumericalFaultError(RuntimeError):
+class NumericalFaultError(MwcnpError, RuntimeError):
     """Training produced non-finite updates; the last good checkpoint is kept."""
 
 
@@ -140,20 +141,51 @@ def dataset_expectations(env: Environment, norml_cfg: NormlConfig) -> dict:
     }
 
 
+def run_identity(cfg: ExperimentConfig) -> dict:
+    """What a run's checkpoints, datasets and evaluation batches are made under, recorded in
+    each (``"run"``; an evaluation batch's ``identity`` holds it): the training fields of its
+    config record (:func:`_training_fields`), the seeds included, but for the physics engine."""
+    return {k: v for k, v in _training_fields(config_record(cfg)).items() if k not in ENGINE_FIELDS}
+
+
+def _other_run(out: Path, piece: str, recorded: dict, identity: dict) -> RunFolderError:
+    """The refusal of a stored ``piece`` of run folder ``out`` made under ``recorded``."""
+    differing = training_differences(recorded, identity, may_differ=ENGINE_FIELDS)
+    return RunFolderError(
+        f"output folder {out}: {piece} was made under another config or seed "
+        f"({', '.join(differing[:4])}{', ...' if len(differing) > 4 else ''} differ); "
+        "pass --overwrite or use another --out"
+    )
+
+
 def preflight(out: Path, cfg: ExperimentConfig, seeds: tuple[int, ...]) -> None:
-    """Check every file a resumed run will read (checkpoints whole, with their metadata; the
-    datasets' metadata) before any work, so a damaged one is refused now, not after a stage."""
+    """Check every file a resumed run will read before any work or write: checkpoints whole,
+    with their metadata; the datasets' metadata; the evaluation batches' metadata. A damaged one
+    is refused (``FileFormatError``), and so is one made under another config or seed than
+    ``cfg``'s (:func:`run_identity`; ``RunFolderError``), naming it."""
+    identity = run_identity(cfg)
     for name, n_chunks in stage_chunks(cfg).items():
-        if (out / "checkpoints" / name).exists():
-            checkpoint_meta(out / "checkpoints" / name, n_chunks)
-    for i in range(len(seeds)):
+        path = out / "checkpoints" / name
+        if path.exists():
+            meta = checkpoint_meta(path, n_chunks)
+            if "run" in meta and meta["run"] != identity:  # versions before it wrote none
+                raise _other_run(out, f"checkpoints/{name}", meta["run"], identity)
+    for i, seed in enumerate(seeds):
         meta_path = dataset_dir(out, seeds, i) / "meta.json"
         if meta_path.exists():
-            check_meta(
-                read_json(meta_path, "dataset metadata"),
-                meta_path.parent,
-                **dataset_expectations(cfg.env, cfg.norml),
-            )
+            meta = read_json(meta_path, "dataset metadata")
+            check_meta(meta, meta_path.parent, **dataset_expectations(cfg.env, cfg.norml), seed=seed)
+            if "run" in meta and meta["run"] != identity:
+                raise _other_run(out, str(meta_path.relative_to(out)), meta["run"], identity)
+    for path in sorted((out / "evaluation").glob("*.ckpt")):
+        try:
+            recorded = read_checkpoint_meta(path).get("identity")
+        except FileFormatError:
+            continue  # computed again (evaluate_stage)
+        if isinstance(recorded, dict):
+            stored = {k: v for k, v in _training_fields(recorded).items() if k not in ENGINE_FIELDS}
+            if stored != identity:
+                raise _other_run(out, f"evaluation/{path.name}", stored, identity)
 
 
 def prepare_run_folder(out: Path, cfg: ExperimentConfig, overwrite: bool) -> tuple[RunFolderLock, bool]:
@@ -161,10 +193,12 @@ def prepare_run_folder(out: Path, cfg: ExperimentConfig, overwrite: bool) -> tup
     partial run of the same config)``. The caller releases the lock when the run ends."""
     lock = claim_run_folder(out)
     try:
-        return lock, _reuse_run_folder(out, cfg, overwrite)
+        resuming = _reuse_run_folder(out, cfg, overwrite)
     except BaseException:
         lock.release()
         raise
+    lock.record_holder()
+    return lock, resuming
 
 
 def _reuse_run_folder(out: Path, cfg: ExperimentConfig, overwrite: bool) -> bool:
@@ -191,6 +225,8 @@ def _reuse_run_folder(out: Path, cfg: ExperimentConfig, overwrite: bool) -> bool
         # eval.tasks_per_batch where the evaluation ran out of memory); evaluation batches it
         # stored under other settings are computed again (evaluate_stage's batch identity)
         settings_changed = saved != record
+    # with or without config.json (an --overwrite interrupted): every stored piece is this config's
+    preflight(out, cfg, cfg.seed_list)
     try:
         (out / "logs").mkdir(parents=True, exist_ok=True)
         probe = out / ".write_probe"
@@ -309,6 +345,7 @@ def _run_chunks(
     run_chunk,
     postfix,
     progress: RunProgress | None = None,
+    identity: dict | None = None,
 ):
     """Run a stage's remaining ``chunks`` under one progress bar -> the last state.
 
@@ -317,7 +354,8 @@ def _run_chunks(
     checkpoint (``host_state`` with the progress) and the jsonl log are rewritten, and
     ``progress`` prints the chunk's line with the time left. ``postfix(rows[0])`` is the bar's
     postfix dict. The summary row also records the source's git state (``git``) and the device
-    kind (``device``) of that chunk.
+    kind (``device``) of that chunk. ``identity``, where given, joins the checkpoint's
+    metadata as ``"run"``.
     """
     n_chunks = chunks.stop
     progress = progress or RunProgress((stage,))
@@ -336,7 +374,8 @@ def _run_chunks(
             rows[0]["git"] = provenance.git_commit()
             rows[0]["device"] = provenance.devices()["device_kind"]
             history.extend(rows)
-            save_checkpoint(ckpt_path, host_state, {"chunks_done": chunk + 1, "history": history})
+            meta = {"chunks_done": chunk + 1, "history": history}
+            save_checkpoint(ckpt_path, host_state, meta if identity is None else {**meta, "run": identity})
             _write_jsonl(jsonl_path, history)
             log.info("%s chunk %d: %s", stage, chunk, rows[0])
             bar.update(units_per_chunk)
@@ -362,8 +401,12 @@ def meta_train_stage(
     diagnostics_every: int,
     mesh=None,
     progress: RunProgress | None = None,
+    identity: dict | None = None,
 ):
     """Meta-train one NoRML agent per seed, logging every task batch to its dataset.
+
+    ``identity`` (:func:`run_identity`), where given, is recorded as ``"run"`` in the checkpoint's
+    metadata and in each new dataset's ``meta.json``.
 
     The history (``logs/meta_train.jsonl``) holds a summary row per chunk (``{chunk, ...}``) and
     the per-iteration metrics and diagnostics (:mod:`mwcnp_jax.diagnostics`) of every seed every
@@ -388,6 +431,7 @@ def meta_train_stage(
             seed=seed,
             log_every_iterations=norml_cfg.log_every_iterations,
             storage_dtype=norml_cfg.log_dtype,
+            extra_meta=None if identity is None else {"run": identity},
         )
         for i, seed in enumerate(seeds)
     ]
@@ -446,6 +490,7 @@ def meta_train_stage(
         run_chunk,
         lambda row: {"post": f"{row['post_update_return']:.2f}"},
         progress,
+        identity,
     )
     for writer in writers:
         writer.finish()
@@ -500,9 +545,10 @@ def cnp_stage(
     seeds: tuple[int, ...],
     mesh=None,
     progress: RunProgress | None = None,
+    identity: dict | None = None,
 ):
     """Train one CNP per seed offline from that seed's dataset (logged as ``norml_cfg`` says)
-    -> CNP models ``[seeds]``."""
+    -> CNP models ``[seeds]``; ``identity`` as in :func:`meta_train_stage`."""
     n_seeds = len(seeds)
     normalizers, train_data, val_data = map(
         stack_trees,
@@ -556,6 +602,7 @@ def cnp_stage(
         run_chunk,
         lambda row: {"val_nll": f"{row['validation_nll']:.3f}"},
         progress,
+        identity,
     )
     return state.model, history
 
@@ -950,6 +997,7 @@ def run_experiment(cfg: ExperimentConfig, command: str | None = None) -> dict:
     run: the meta-policy and CNP of that finished run are evaluated under ``cfg.eval``.
     """
     spec = cfg.spec
+    check_precision()
     devices = available_devices()  # before anything is written: a missing backend writes nothing
     out = Path(cfg.out)
     check_output_path(out)
@@ -960,10 +1008,8 @@ def run_experiment(cfg: ExperimentConfig, command: str | None = None) -> dict:
     if cfg.reuse_training_from is not None:  # before the run folder is made: a refusal writes nothing
         trained = load_trained(Path(cfg.reuse_training_from), cfg, seeds)
         seconds["load_trained"] = time.perf_counter() - start
-    lock, resuming = prepare_run_folder(out, cfg, cfg.overwrite)
+    lock, resuming = prepare_run_folder(out, cfg, cfg.overwrite)  # checks every stored piece
     with lock:
-        if resuming:
-            preflight(out, cfg, seeds)
         record = _run_stages(
             cfg, spec, out, seeds, devices, resuming, trained, seconds, provenance.provenance(command)
         )
@@ -997,12 +1043,22 @@ def _run_stages(
         progress = RunProgress(("meta-train", "cnp", "evaluate"))
         start = time.perf_counter()
         meta_params, meta_history = meta_train_stage(
-            cfg.env, cfg.norml, out, seeds, cfg.meta_chunk_iterations, cfg.diagnostics_every, mesh, progress
+            cfg.env,
+            cfg.norml,
+            out,
+            seeds,
+            cfg.meta_chunk_iterations,
+            cfg.diagnostics_every,
+            mesh,
+            progress,
+            run_identity(cfg),
         )
         seconds["meta_train"] = time.perf_counter() - start
         progress.set_estimate("evaluate", _evaluation_estimate(cfg, out / "logs" / "meta_train.jsonl"))
         start = time.perf_counter()
-        cnp_model, cnp_history = cnp_stage(cfg.env, cfg.norml, cfg.cnp, out, seeds, mesh, progress)
+        cnp_model, cnp_history = cnp_stage(
+            cfg.env, cfg.norml, cfg.cnp, out, seeds, mesh, progress, run_identity(cfg)
+        )
         seconds["cnp_train"] = time.perf_counter() - start
     start = time.perf_counter()
     store, identity = out / "evaluation", _evaluation_identity(cfg)

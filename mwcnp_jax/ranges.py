@@ -14,6 +14,8 @@ import functools
 import math
 from typing import Any
 
+from mwcnp_jax.errors import ConfigError
+
 
 @dataclasses.dataclass(frozen=True)
 class Interval:
@@ -63,7 +65,8 @@ def field_errors(config: Any, ranges: dict[str, str], section: str) -> list[str]
 
 
 def check_ranges(config: Any, ranges: dict[str, str], section: str) -> None:
-    """Raise ``ValueError`` naming the first field of ``config`` outside its range."""
+    """Raise :class:`~mwcnp_jax.errors.ConfigError` (a ``ValueError``) naming the first field of
+    ``config`` outside its range."""
     errors = field_errors(config, ranges, section)
     if errors:
-        raise ValueError(errors[0])
+        raise ConfigError(errors[0])

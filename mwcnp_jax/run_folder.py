@@ -4,8 +4,11 @@ A folder becomes a run folder when a run first claims it (it must then be new or
 writes ``MARKER`` into it, and only a folder holding that marker is ever resumed or overwritten,
 and then only the entries in ``RUN_ENTRIES`` are deleted. While a run works in the folder it holds
 an exclusive ``fcntl.flock`` on ``LOCK``: the operating system releases it when the process ends,
-however it ends, so a killed run never leaves a stale lock. The lock file holds the PID of the
-process holding the lock, for the message that refuses a second writer.
+however it ends, so a killed run never leaves a stale lock. A second writer is refused naming the
+live holder's PID (from the kernel's lock table, ``/proc/locks``, where there is one; else the PID
+the holder wrote into the lock file). A command that takes the lock writes its PID there only once
+it has passed every check (:meth:`RunFolderLock.record_holder`), so a refused command leaves the
+folder as it found it.
 """
 
 from __future__ import annotations
@@ -16,6 +19,7 @@ import os
 import shutil
 from pathlib import Path
 
+from mwcnp_jax.errors import MwcnpError
 from mwcnp_jax.io import atomic_write_json, read_json
 
 MARKER = ".mwcnp-run"
@@ -33,7 +37,7 @@ RUN_ENTRIES = (
 )
 
 
-class RunFolderError(ValueError):
+class RunFolderError(MwcnpError, ValueError):
     """The output folder cannot be used for this run."""
 
 
@@ -68,7 +72,8 @@ def _foreign_entries(out: Path) -> list[str]:
 
 
 class RunFolderLock:
-    """An exclusive lock on ``out/LOCK``; ``release()`` (or the process's end) frees it."""
+    """An exclusive lock on ``out/LOCK``; ``release()`` (or the process's end) frees it. Taking
+    it changes nothing in an existing lock file; :meth:`record_holder` writes this PID there."""
 
     def __init__(self, out: Path):
         self.path = out / LOCK
@@ -83,9 +88,13 @@ class RunFolderLock:
                 f"output folder {out} is in use by another run ({_holder(self.path)}); "
                 "wait for it to end or use another --out"
             ) from None
-        os.ftruncate(fd, 0)
-        os.write(fd, f"{os.getpid()}\n".encode())
         self._fd: int | None = fd
+
+    def record_holder(self) -> None:
+        """Write this process's PID into the lock file (for systems without ``/proc/locks``)."""
+        if self._fd is not None:
+            os.ftruncate(self._fd, 0)
+            os.pwrite(self._fd, f"{os.getpid()}\n".encode(), 0)
 
     def release(self) -> None:
         if self._fd is not None:
@@ -101,11 +110,33 @@ class RunFolderLock:
 
 
 def _holder(lock_path: Path) -> str:
+    """``"PID n"`` of the process holding the flock on ``lock_path``: from the kernel's lock
+    table where it has one, else as the lock file records it (``"PID unknown"`` if neither)."""
+    pid = flock_holder(lock_path)
+    if pid is None:
+        try:
+            recorded = lock_path.read_text().strip()
+        except OSError:
+            recorded = ""
+        pid = int(recorded) if recorded.isdigit() else None
+    return "PID unknown" if pid is None else f"PID {pid}"
+
+
+def flock_holder(path: Path, locks: Path = Path("/proc/locks")) -> int | None:
+    """The PID the kernel's lock table ``locks`` names as holding a ``flock`` on the file
+    ``path``; None where the table is missing or lists no holder of that file."""
     try:
-        pid = lock_path.read_text().strip()
+        st = os.stat(path)
+        table = locks.read_text()
     except OSError:
-        pid = ""
-    return f"PID {pid}" if pid.isdigit() else "PID unknown"
+        return None
+    device = f"{os.major(st.st_dev):02x}:{os.minor(st.st_dev):02x}:{st.st_ino}"
+    for line in table.splitlines():
+        fields = line.split()
+        # "1: FLOCK ADVISORY WRITE <pid> <maj:min:inode> 0 EOF"; waiters carry "->" after the id
+        if len(fields) >= 6 and fields[1] == "FLOCK" and fields[5] == device and fields[4].isdigit():
+            return int(fields[4])
+    return None
 
 
 def claim_run_folder(out: Path) -> RunFolderLock:
@@ -141,9 +172,10 @@ def claim_run_folder(out: Path) -> RunFolderLock:
 
 
 def clear_run(out: Path) -> None:
-    """Delete what a run wrote in the claimed run folder ``out`` (its ``RUN_ENTRIES`` only)."""
+    """Delete what a run wrote in the claimed run folder ``out`` (its ``RUN_ENTRIES`` only),
+    ``config.json`` last: a deletion cut short leaves the config its remaining pieces belong to."""
     assert is_run_folder(out), out
-    for name in RUN_ENTRIES:
+    for name in sorted(RUN_ENTRIES, key=lambda name: name == "config.json"):
         path = out / name
         if path.is_dir() and not path.is_symlink():
             shutil.rmtree(path)

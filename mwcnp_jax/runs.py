@@ -94,11 +94,15 @@ def run_seeds(record: dict) -> tuple[int, ...]:
     return tuple(range(record["seed"], record["seed"] + record["seeds"]))
 
 
-def config_from_record(record: dict, spec) -> Any:
+def config_from_record(record: dict, spec=None) -> Any:
     """The :class:`mwcnp_jax.config.ExperimentConfig` a run's ``config.json`` ``record``
-    describes, with the experiment's ``spec`` (not part of the file)."""
-    from mwcnp_jax.config import ExperimentConfig
+    describes, with the experiment's ``spec`` (not part of the file; ``None``: a spec of no test
+    settings, which checks every field but the settings). Every field is checked as a config
+    built in code is (``ValueError`` naming the field)."""
+    from mwcnp_jax.config import ExperimentConfig, ExperimentSpec
 
+    if spec is None:
+        spec = ExperimentSpec(metric="", settings=(), paper={}, figures=())
     nested = config_sections(record)
     top = {
         k: v
@@ -108,22 +112,45 @@ def config_from_record(record: dict, spec) -> Any:
     return ExperimentConfig(**top, **nested, spec=spec)
 
 
+def read_run_config(path: Path, env_overrides: dict | None = None) -> tuple[dict, Any]:
+    """The ``config.json`` record of the run folder ``path`` and the config it describes
+    (:func:`config_from_record`, no spec; ``env_overrides`` replaces fields of its ``env`` section,
+    the record keeps the file's values). Raises :class:`RunFolderError` where ``path`` holds no
+    run and :class:`FileFormatError` where its ``config.json`` is not a run config one can use
+    (a missing section, a field of the wrong type, a value no run can use), naming the file."""
+    from mwcnp_jax.run_folder import RunFolderError
+
+    config_path = path / "config.json"
+    if not path.is_dir() or not config_path.is_file():
+        raise RunFolderError(f"{path} is not a run folder (it holds no config.json)")
+    record = read_json(config_path, "run config")
+    if not isinstance(record, dict) or not isinstance(record.get("env"), dict) or "name" not in record["env"]:
+        raise RunFolderError(
+            f"{path} is not a run folder ({config_path} is not a run config: no env section)"
+        )
+    try:
+        return record, config_from_record({**record, "env": {**record["env"], **(env_overrides or {})}})
+    except FileFormatError as err:
+        raise FileFormatError(f"{config_path}: {err}") from None
+    except (KeyError, TypeError, ValueError) as err:
+        what = f"no field {err}" if isinstance(err, KeyError) else str(err)
+        raise FileFormatError(f"{config_path}: {what}") from None
+
+
 def load_run(path: str | Path, env_overrides: dict | None = None) -> Run:
     """The env, config, meta-policy parameters, CNP and normaliser of the finished run in ``path``
     (its ``config.json`` and ``checkpoints/``); pure pytrees, ready to ``jit``. ``env_overrides``
     replaces fields of the ``env`` section before the env is built (``{"backend": "auto"}``: the
-    Walker's physics engine; ``config`` keeps the file's values)."""
-    from mwcnp_jax.pipeline import load_finished_checkpoints  # pipeline imports this package's parts
+    Walker's physics engine; ``config`` keeps the file's values). A folder that holds no run raises :class:`~mwcnp_jax.run_folder.RunFolderError`, a ``config.json`` one
+    cannot use :class:`FileFormatError`."""
+    from mwcnp_jax.pipeline import load_finished_checkpoints, stage_chunks  # pipeline imports this package
 
     path = Path(path)
-    config = read_json(path / "config.json", "run config")
-    sections = config_sections({**config, "env": {**config["env"], **(env_overrides or {})}})
-    env, norml, cnp_cfg = sections["env"], sections["norml"], sections["cnp"]
-    seeds = run_seeds(config)
-    n_chunks = {
-        "meta.ckpt": norml.n_iterations // config["meta_chunk_iterations"],
-        "cnp.ckpt": cnp_cfg.n_steps // cnp_cfg.steps_per_chunk,
-    }
-    meta_params, cnp_model, _, _ = load_finished_checkpoints(path, env, norml, cnp_cfg, seeds, n_chunks)
+    config, cfg = read_run_config(path, env_overrides)
+    env, norml, cnp_cfg = cfg.env, cfg.norml, cfg.cnp
+    seeds = cfg.seed_list
+    meta_params, cnp_model, _, _ = load_finished_checkpoints(
+        path, env, norml, cnp_cfg, seeds, stage_chunks(cfg)
+    )
     cnp = CNP(env.obs_dim, env.act_dim, cnp_cfg)
     return Run(env, config, norml, meta_params, cnp, cnp_model, cnp_model.normalizer)

@@ -15,22 +15,47 @@ from __future__ import annotations
 import jax
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
+from mwcnp_jax.errors import MwcnpError, PrecisionError
+
 AXIS = "batch"
 
 
-class DeviceError(RuntimeError):
+class DeviceError(MwcnpError, RuntimeError):
     """No device of the requested platform (``JAX_PLATFORMS``) can be initialised."""
+
+
+def check_precision() -> None:
+    """Raise :class:`~mwcnp_jax.errors.PrecisionError` when JAX runs in 64-bit mode
+    (``JAX_ENABLE_X64``, or ``jax_enable_x64`` set in code): every model, checkpoint and dataset
+    of mwcnp_jax is float32."""
+    if jax.config.read("jax_enable_x64"):
+        raise PrecisionError(
+            "JAX_ENABLE_X64 (jax_enable_x64) is on; mwcnp_jax runs in float32 only: unset JAX_ENABLE_X64"
+        )
 
 
 def available_devices() -> list:
     """``jax.devices()``, or a one-line ``DeviceError`` when the backend cannot start (e.g.
-    ``JAX_PLATFORMS=cuda`` on a machine without a GPU)."""
+    ``JAX_PLATFORMS=cuda`` on a machine without a GPU, which jax 0.10 reports as a bare
+    ``AssertionError``)."""
     try:
         return list(jax.devices())
-    except RuntimeError as err:
-        reason = str(err).splitlines()[0].split(" (set JAX_PLATFORMS")[0]
+    except (RuntimeError, AssertionError) as err:
+        lines = str(err).splitlines()
         wanted = getattr(jax.config, "jax_platforms", None) or "default"
+        missing = f"no {wanted} backend started (its plugin is not installed or it finds no device)"
+        reason = lines[0].split(" (set JAX_PLATFORMS")[0] if lines else missing
         raise DeviceError(f"no usable JAX device (JAX_PLATFORMS={wanted}): {reason}") from None
+
+
+def backend_failure() -> DeviceError | None:
+    """The :class:`DeviceError` :func:`available_devices` raises on this machine, or None where
+    a backend starts."""
+    try:
+        available_devices()
+    except DeviceError as err:
+        return err
+    return None
 
 
 def batch_mesh(devices=None) -> Mesh | None:

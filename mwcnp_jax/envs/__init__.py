@@ -5,6 +5,7 @@ from __future__ import annotations
 import importlib
 
 from mwcnp_jax.envs.base import Environment, StepResult
+from mwcnp_jax.errors import MwcnpError
 
 _REGISTRY = {
     "point": ("mwcnp_jax.envs.point", "PointEnv"),
@@ -15,8 +16,8 @@ _REGISTRY = {
 ENV_NAMES = tuple(_REGISTRY)
 
 
-class UnknownEnvironmentError(ValueError):
-    pass
+class UnknownEnvironmentError(MwcnpError, ValueError):
+    """No environment is registered under the name asked for."""
 
 
 def env_class(name: str) -> type[Environment]:
