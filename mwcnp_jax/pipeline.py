@@ -174,9 +174,9 @@ def preflight(out: Path, cfg: ExperimentConfig, seeds: tuple[int, ...]) -> None:
         meta_path = dataset_dir(out, seeds, i) / "meta.json"
         if meta_path.exists():
             meta = read_json(meta_path, "dataset metadata")
-            check_meta(meta, meta_path.parent, **dataset_expectations(cfg.env, cfg.norml), seed=seed)
-            if "run" in meta and meta["run"] != identity:
+            if isinstance(meta, dict) and "run" in meta and meta["run"] != identity:
                 raise _other_run(out, str(meta_path.relative_to(out)), meta["run"], identity)
+            check_meta(meta, meta_path.parent, **dataset_expectations(cfg.env, cfg.norml), seed=seed)
     for path in sorted((out / "evaluation").glob("*.ckpt")):
         try:
             recorded = read_checkpoint_meta(path).get("identity")

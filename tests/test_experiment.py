@@ -5,7 +5,9 @@ need a process of their own (a kill, the real exit status and stderr) run one, t
 the same ``main`` in-process.
 """
 
+import errno
 import json
+import os
 import shutil
 import signal
 import subprocess
@@ -187,6 +189,92 @@ def test_table_of_a_run_recorded_before_a_pair_existed_is_rewritten(finished_run
     assert "From data (" in table
     assert note.startswith("Table rewritten from results.json by `python -m experiments.report --table` at ")
     assert json.loads((copy / "results.json").read_text()) == older  # the record is left as written
+
+
+def test_table_of_a_read_only_run_folder_is_refused_in_one_line(finished_run, tmp_path, capsys, monkeypatch):
+    from experiments.report import main as report_main
+    from mwcnp_jax import report
+
+    copy = tmp_path / "read_only"
+    copy.mkdir()
+    for name in ("config.json", "results.json"):
+        (copy / name).write_bytes((finished_run / name).read_bytes())
+    copy.chmod(0o555)
+    if os.geteuid() == 0:  # root writes into a read-only folder: its figure writer fails as the user's would
+
+        def denied(env, spec, evaluations, record, folder):
+            raise PermissionError(errno.EACCES, "Permission denied", str(folder))
+
+        monkeypatch.setattr(report, "write_figures", denied)
+    try:
+        with pytest.raises(SystemExit) as exit_:
+            report_main([str(copy), "--table"])
+    finally:
+        copy.chmod(0o755)
+    err = capsys.readouterr().err.strip().splitlines()
+    assert exit_.value.code == 1 and len(err) == 1, err
+    assert err[0].startswith(f"error: {copy}: cannot write ") and "Permission denied" in err[0], err
+    assert sorted(p.name for p in copy.iterdir()) == ["config.json", "results.json"]
+
+
+def folder_bytes(folder: Path) -> dict[str, bytes]:
+    """Every file under ``folder`` (hidden ones too) by its relative path -> its bytes."""
+    return {str(p.relative_to(folder)): p.read_bytes() for p in sorted(folder.rglob("*")) if p.is_file()}
+
+
+def test_a_finished_run_folder_is_byte_identical_after_every_refused_command(finished_run, tmp_path, capsys):
+    from experiments.compare import main as compare_main
+
+    before = folder_bytes(finished_run)
+    assert ".mwcnp-run.lock" in before and "checkpoints/meta.ckpt" in before
+    refused = [
+        (point.main, [*TINY, "--out", str(finished_run)], "already holds a finished run"),
+        (point.main, [*TINY, "--seed", "5", "--out", str(finished_run)], "already holds a finished run"),
+        (point.main, [*TINY, "--bogus", "--out", str(finished_run)], "Unrecognized options"),
+        (
+            point.main,
+            [*TINY, "--out", str(finished_run), "--reuse-training-from", str(finished_run), "--overwrite"],
+            "must name another folder than --out",
+        ),
+        (
+            point.main,
+            [
+                *TINY,
+                "--out",
+                str(finished_run),
+                "--reuse-training-from",
+                str(tmp_path / "none"),
+                "--overwrite",
+            ],
+            "does not exist",
+        ),
+        (compare_main, [str(finished_run), str(tmp_path / "none")], "does not exist"),
+    ]
+    for main, argv, message in refused:
+        with pytest.raises(SystemExit) as exit_:
+            main(argv)
+        err = capsys.readouterr().err.strip().splitlines()
+        assert exit_.value.code != 0 and message in err[-1], (argv, err)
+        assert folder_bytes(finished_run) == before, argv
+    holder = subprocess.Popen(  # another run holds the folder: --overwrite is refused too
+        [sys.executable, "-c", LOCK_AND_WAIT, str(finished_run / ".mwcnp-run.lock")],
+        stdout=subprocess.PIPE,
+        text=True,
+    )
+    try:
+        assert holder.stdout.readline().strip() == "locked"
+        code, err = run_in_process(capsys, [*TINY, "--out", str(finished_run), "--overwrite"])
+        assert code == 1 and f"in use by another run (PID {holder.pid})" in err, err
+    finally:
+        holder.kill()
+        holder.wait()
+    assert folder_bytes(finished_run) == before
+
+
+LOCK_AND_WAIT = (
+    "import fcntl, sys, time; f = open(sys.argv[1], 'a'); fcntl.flock(f, fcntl.LOCK_EX); "
+    "print('locked', flush=True); time.sleep(600)"
+)
 
 
 def test_figures_are_redrawn_against_the_tasks_the_run_drew(tmp_path, monkeypatch):

@@ -61,14 +61,16 @@ def lock_holder():
     """Start a process (not this one) that holds a folder's lock until killed -> its Popen."""
     procs = []
 
-    def hold(out: Path) -> subprocess.Popen:
+    def hold(out: Path, record_pid: bool = True) -> subprocess.Popen:
         code = (
-            "import fcntl, os, sys, time; f = open(sys.argv[1], 'a+'); "
-            "fcntl.flock(f, fcntl.LOCK_EX); f.truncate(0); f.write(f'{os.getpid()}\\n'); f.flush(); "
+            "import fcntl, os, sys, time; f = open(sys.argv[1], 'a+'); fcntl.flock(f, fcntl.LOCK_EX); "
+            "sys.argv[2] == 'record' and (f.truncate(0), f.write(f'{os.getpid()}\\n'), f.flush()); "
             "print('locked', flush=True); time.sleep(600)"
         )
         proc = subprocess.Popen(
-            [sys.executable, "-c", code, str(out / LOCK)], stdout=subprocess.PIPE, text=True
+            [sys.executable, "-c", code, str(out / LOCK), "record" if record_pid else "no"],
+            stdout=subprocess.PIPE,
+            text=True,
         )
         procs.append(proc)
         assert proc.stdout.readline().strip() == "locked"
@@ -92,6 +94,28 @@ def test_a_second_writer_is_refused_naming_the_holder(capsys, tmp_path, lock_hol
     assert "in use by another run" in err[0] and f"PID {holder.pid}" in err[0], err
     assert (out / "checkpoints" / "meta.ckpt").read_bytes() == b"the other run's"
     assert not (out / "config.json").exists()
+
+
+def test_the_refusal_names_the_live_holder_not_a_killed_one(tmp_path, lock_holder):
+    """A run killed by SIGKILL left its PID in the lock file; the run that holds the folder now
+    has not written its own yet (it writes it once its checks pass): the refusal names it."""
+    out = finished_run_folder(tmp_path / "run")
+    killed = lock_holder(out)
+    killed.send_signal(signal.SIGKILL)
+    killed.wait()
+    live = lock_holder(out, record_pid=False)
+    assert (out / LOCK).read_text().strip() == str(killed.pid)
+    with pytest.raises(RunFolderError, match=f"in use by another run .PID {live.pid}."):
+        claim_run_folder(out)
+    assert (out / LOCK).read_text().strip() == str(killed.pid)  # the refusal wrote nothing
+
+
+def test_a_refused_claim_leaves_the_lock_file_as_it_was(capsys, tmp_path):
+    out = finished_run_folder(tmp_path / "run")
+    (out / LOCK).write_text("12345\n")  # the finished run's, which has ended
+    code, err = run_cli(capsys, [*TINY, "--out", str(out)])
+    assert code == 1 and "already holds a finished run" in err[-1]
+    assert (out / LOCK).read_text() == "12345\n"
 
 
 def test_the_lock_dies_with_its_process(tmp_path, lock_holder):
@@ -149,7 +173,7 @@ def test_an_empty_or_ambiguous_output_path_is_refused(capsys, tmp_path, monkeypa
     assert list(work.iterdir()) == [] and sorted(p.name for p in tmp_path.iterdir()) == ["work"]
 
 
-@pytest.mark.parametrize("platforms", ["tpu", "nosuchplatform"])
+@pytest.mark.parametrize("platforms", ["tpu", "nosuchplatform", "cuda"])
 def test_a_missing_or_unknown_accelerator_writes_nothing(tmp_path, platforms):
     out = tmp_path / "run"
     env = subprocess_env(JAX_PLATFORMS=platforms)
