@@ -70,9 +70,9 @@ class EvalConfig:
     read literally; the whole horizon where a setting reads the whole real rollout)."""
     tasks_per_batch: int = 25
     """Target tasks evaluated per compiled call (the progress bar advances per batch); 0: all
-    target tasks in one call. With ``threefry2x32`` keys a task's draws do not depend on the
-    batch; with ``rbg`` (the experiments' default) they do, so a result is reproduced with the
-    same value (earlier runs evaluated all target tasks in one call: 0)."""
+    target tasks in one call. With ``threefry2x32`` keys (the experiments' default) a task's
+    draws do not depend on the batch; with ``rbg`` they do, so an ``rbg`` result is reproduced
+    with the same value (earlier runs evaluated all target tasks in one call: 0)."""
 
     imagination_clip: float = 0.0
     """Imagined observations are clipped to the dataset's ``obs_mean +- imagination_clip *

@@ -776,7 +776,7 @@ def batch_identity(
 ) -> dict:
     """The metadata a stored evaluation batch must carry to be reused: ``identity`` (what else
     decides the result: the config), the setting, the batch's target task ids, the compiled batch
-    size (it changes ``rbg`` draws) and the models' digest."""
+    size (it changes the draws of ``rbg`` keys) and the models' digest."""
     return {
         "identity": identity,
         "setting": setting,

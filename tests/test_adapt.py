@@ -220,6 +220,30 @@ def test_evaluation_in_batches_of_target_tasks_matches_one_call():
     assert_trees_close(batched, whole)
 
 
+@pytest.mark.parametrize("impl", ["threefry2x32", "rbg"])
+def test_a_task_draws_the_same_in_any_batch_under_the_default_prng(impl):
+    """Target tasks 1-2 evaluated in a batch of their own (padded to 4, as for 4 devices) get the
+    numbers they get in the batch of all three under the experiments' default PRNG; under ``rbg``,
+    which draws a vmapped batch from its first key, they do not (why the default is threefry2x32)."""
+    from experiments.cli import default_prng
+    from mwcnp_jax.config import ExperimentConfig
+    from mwcnp_jax.pipeline import batch_evaluator
+
+    assert ExperimentConfig.__dataclass_fields__["prng_impl"].default == "threefry2x32"
+    env = DivergingLineEnv()
+    ids = np.asarray(env.target_task_ids)
+    with default_prng(impl):
+        cfg, params, model = line_models()
+        evaluate = batch_evaluator(env, cfg, CNP_CFG, EVAL, 1, keep_rollouts=False)
+        keys = jnp.stack([jax.random.PRNGKey(3)])
+        whole = evaluate(params, model, keys, 2, jnp.asarray(ids), 0).returns
+        part = evaluate(params, model, keys, 2, jnp.asarray(np.resize(ids[1:], 4)), 1).returns
+    whole = {m: np.asarray(r)[:, 1:] for m, r in whole.items()}
+    part = {m: np.asarray(r)[:, : len(ids) - 1] for m, r in part.items()}
+    same = all(np.allclose(whole[m], part[m], rtol=1e-6, atol=1e-7) for m in METHODS)
+    assert same == (impl == "threefry2x32"), {m: (whole[m], part[m]) for m in ("PRE", "MWCNP")}
+
+
 def test_an_evaluation_resumes_from_the_batches_it_stored(tmp_path):
     """Batches saved with matching metadata are loaded; others (another identity, an unreadable
     file) are computed again; without a store or rollouts the returns are the same."""

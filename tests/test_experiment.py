@@ -292,7 +292,8 @@ def test_figures_are_redrawn_against_the_tasks_the_run_drew(tmp_path, monkeypatc
     # obs_dim: a fixed fact of the env that older versions wrote into config.json; it is left out
     walker = {"name": "walker", "num_target_tasks": 3, "obs_dim": 17}
     (run / "config.json").write_text(json.dumps({"env": walker, "prng_impl": "rbg"}))
-    record = {"env": "walker", "metric": "post_update_return", "rows": [], "target_task_ids": ids}
+    row = {"setting": "1-rollout", "method": "MWCNP", "per_task": [0.0] * len(ids)}
+    record = {"env": "walker", "metric": "post_update_return", "rows": [row], "target_task_ids": ids}
     (run / "results.json").write_text(json.dumps(record))
     drawn_against = []
 

@@ -151,7 +151,7 @@ class WalkerEnv(Environment):
         """Multipliers for ``task_ids [n]`` -> ``WalkerParams`` with leaves ``[n, ...]``.
 
         Drawn from ``PRNGKey(task_seed)`` under JAX's default PRNG, so a run's tasks are these
-        under its ``prng_impl`` (the experiments' default ``rbg``; ``experiments.cli.default_prng``).
+        under its ``prng_impl`` (``experiments.cli.default_prng``).
         """
         base_key = jax.random.PRNGKey(self.task_seed)
         return jax.vmap(
