@@ -18,6 +18,8 @@ from pathlib import Path
 
 import numpy as np
 
+from experiments.cli import entry_point
+
 
 def read_rows(run: Path) -> tuple[list[dict], list[dict]]:
     """A run's per-iteration rows ``{iteration, seed, ...}`` and chunk rows ``{chunk, ...}``."""
@@ -46,6 +48,7 @@ def curves(rows: list[dict], metric: str) -> tuple[np.ndarray, np.ndarray]:
     return np.asarray(kept), np.asarray([[table[(s, i)] for i in kept] for s in seeds])
 
 
+@entry_point
 def main(argv: Sequence[str] | None = None) -> None:
     parser = argparse.ArgumentParser(
         prog="python -m experiments.learning_curves", description=__doc__.split("\n")[0]

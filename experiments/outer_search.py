@@ -24,6 +24,8 @@ from pathlib import Path
 
 import numpy as np
 
+from experiments.cli import entry_point
+
 SCALES: dict[str, tuple[str, ...]] = {
     "point": ("--preset", "paper", "--cnp.n-steps", "1000", "--cnp.steps-per-chunk", "500"),
     "cartpole": (
@@ -152,6 +154,7 @@ def summary_table(record: dict) -> str:
     return "\n".join(lines) + "\n"
 
 
+@entry_point
 def main(argv: Sequence[str] | None = None) -> None:
     parser = argparse.ArgumentParser(
         prog="python -m experiments.outer_search", description=__doc__.split("\n")[0]
