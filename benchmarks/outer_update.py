@@ -110,6 +110,7 @@ def run(
     return record
 
 
+@common.entry_point
 def main() -> None:
     p = common.parser(__doc__.split("\n")[0])
     p.add_argument(
