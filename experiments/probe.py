@@ -20,7 +20,7 @@ from collections.abc import Sequence
 from pathlib import Path
 from types import SimpleNamespace
 
-from experiments.cli import EXPERIMENTS, fail, run_main
+from experiments.cli import EXPERIMENTS, entry_point, fail, run_main
 from mwcnp_jax.io import FileFormatError, atomic_write_json, atomic_write_text, read_json
 from mwcnp_jax.probe import DEFAULT_SCALES
 
@@ -44,6 +44,7 @@ def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
     return args
 
 
+@entry_point
 def main(argv: Sequence[str] | None = None) -> None:
     args = parse_args(argv)
     try:

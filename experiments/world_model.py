@@ -33,7 +33,7 @@ from pathlib import Path
 
 import numpy as np
 
-from experiments.cli import EXPERIMENTS, close_progress_bars, default_prng, fail
+from experiments.cli import EXPERIMENTS, close_progress_bars, default_prng, entry_point, fail
 
 FILES = ("world_model.json", "world_model.md", "error_vs_k.png", "episode_lengths.png")
 LENGTH_BINS = 20
@@ -418,6 +418,7 @@ def report(args: argparse.Namespace, command: str) -> Path:
     return out
 
 
+@entry_point
 def main(argv: Sequence[str] | None = None) -> None:
     argv = list(sys.argv[1:] if argv is None else argv)
     args = parse_args(argv)
