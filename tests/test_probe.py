@@ -87,19 +87,19 @@ def _close(a, b, atol=1e-6):
 
 def test_rebuilt_theta_0_is_what_meta_training_started_from(frozen_run):
     run = load_run(frozen_run)
-    assert run.config["prng_impl"] == "rbg"
-    initial = _rebuilt(run, "rbg", (3, 4))
+    assert run.config["prng_impl"] == "threefry2x32"  # the experiments' default
+    initial = _rebuilt(run, "threefry2x32", (3, 4))
     assert _close(initial, run.meta_params.policy)
     # the check can fail: another training seed, or another PRNG, gives other parameters
-    assert not _close(_rebuilt(run, "rbg", (4, 5)), run.meta_params.policy)
-    assert not _close(_rebuilt(run, "threefry2x32", (3, 4)), run.meta_params.policy)
+    assert not _close(_rebuilt(run, "threefry2x32", (4, 5)), run.meta_params.policy)
+    assert not _close(_rebuilt(run, "rbg", (3, 4)), run.meta_params.policy)
 
 
 def test_rebuilt_theta_0_gives_the_logged_distances_moved(moving_run):
     """``moved_rms`` / ``moved_max`` of each seed's last logged row are theta - theta_0 with the
     theta_0 meta-training used; the rebuilt one gives the same, and results.md shows them."""
     run = load_run(moving_run)
-    initial = _rebuilt(run, "rbg", (3, 4))
+    initial = _rebuilt(run, run.config["prng_impl"], (3, 4))
     rows = [json.loads(line) for line in (moving_run / "logs" / "meta_train.jsonl").read_text().splitlines()]
     last = {r["seed"]: r for r in rows if r.get("iteration") == 1}
     from mwcnp_jax.diagnostics import flat_groups
