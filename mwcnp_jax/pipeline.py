@@ -215,7 +215,11 @@ def _reuse_run_folder(out: Path, cfg: ExperimentConfig, overwrite: bool) -> bool
     if resuming:
         saved = read_config_record(config_path, cfg)
         # its checkpoints continue only where everything trained is the same, the engine included
-        differing = training_differences(_training_fields(saved), _training_fields(record), may_differ=())
+        differing = training_differences(
+            recorded_with_defaults(cfg, _training_fields(saved), _training_fields(record)),
+            _training_fields(record),
+            may_differ=(),
+        )
         if differing:
             raise RunFolderError(
                 f"output folder {out} holds a partial run with another config ({', '.join(differing)} "
@@ -876,6 +880,12 @@ def _training_fields(record: dict) -> dict:
     return flat
 
 
+def recorded_with_defaults(cfg, saved: dict, wanted: dict) -> dict:
+    """A flattened training record ``saved`` with every field of ``wanted`` it lacks at that
+    field's default: a run recorded before a setting existed ran with its default."""
+    return {**{k: _field_default(cfg, k) for k in wanted if k not in saved}, **saved}
+
+
 def _field_default(cfg, dotted: str):
     """The dataclass default of ``cfg``'s field ``"group.name"`` or ``"name"``, as recorded."""
     *groups, name = dotted.split(".")
@@ -924,7 +934,7 @@ def load_trained(src: Path, cfg: ExperimentConfig, seeds: tuple[int, ...]):
     wanted = _training_fields(config_record(cfg))
     # a field the saved run did not record yet ran with that field's default; keys only the saved
     # record has are facts older versions wrote as settings (env.obs_dim, checked above)
-    saved = {k: saved[k] if k in saved else _field_default(cfg, k) for k in wanted}
+    saved = {k: v for k, v in recorded_with_defaults(cfg, saved, wanted).items() if k in wanted}
     differing = training_differences(saved, wanted)
     if differing:
         raise RunFolderError(

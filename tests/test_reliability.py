@@ -11,7 +11,7 @@ import experiments.__main__ as experiments_main
 from experiments import point
 from mwcnp_jax import io as mw_io
 from mwcnp_jax.data import DatasetError, DatasetWriter, load_dataset
-from mwcnp_jax.pipeline import config_record
+from mwcnp_jax.pipeline import RunFolderError, config_record
 from mwcnp_jax.run_folder import mark_run_folder
 
 QUICK = ["--preset", "quick"]
@@ -118,6 +118,26 @@ def test_partial_run_resumes_with_other_evaluation_settings(tmp_path):
     lock, resuming = prepare_run_folder(out, cfg, overwrite=False)
     lock.release()
     assert resuming and json.loads((out / "config.json").read_text()) == config_record(cfg)
+
+
+def test_partial_run_recorded_before_a_setting_existed_resumes(tmp_path):
+    """A config.json without a field added since (an outer-update setting) ran with its default:
+    the run resumes; a recorded value other than the default is still refused."""
+    from mwcnp_jax.pipeline import prepare_run_folder
+
+    out = mark_run_folder(tmp_path)
+    cfg = _quick_config(out)
+    saved = config_record(cfg)
+    for name in ("outer_epochs", "lr_schedule", "clip_ratio", "log_std_floor"):
+        del saved["norml"][name]
+    (out / "config.json").write_text(json.dumps(saved))
+    lock, resuming = prepare_run_folder(out, cfg, overwrite=False)
+    lock.release()
+    assert resuming
+    saved["norml"]["outer_epochs"] = 3
+    (out / "config.json").write_text(json.dumps(saved))
+    with pytest.raises(RunFolderError, match="norml.outer_epochs"):
+        prepare_run_folder(out, cfg, overwrite=False)
 
 
 def test_corrupted_checkpoint_on_resume_is_named(capsys, tmp_path):
