@@ -50,6 +50,9 @@ class WalkerDims(Environment):
     def step(self, key, state, action, params):
         raise NotImplementedError("imagination only")
 
+    def describe_tasks(self, params):
+        raise NotImplementedError("imagination only")
+
     def reward_from_obs(self, obs, action, next_obs):  # as mwcnp_jax/envs/walker/rules.py
         forward_velocity = 0.5 * (obs[..., 8] + next_obs[..., 8])
         return forward_velocity + 1.0 - 1e-3 * jnp.sum(jnp.square(action), axis=-1)

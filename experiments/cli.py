@@ -15,6 +15,7 @@ import contextlib
 import dataclasses
 import functools
 import io
+import os
 import shlex
 import sys
 from collections.abc import Callable, Sequence
@@ -23,6 +24,7 @@ from typing import Annotated, Literal
 
 import tyro
 
+from mwcnp_jax import compilation_cache
 from mwcnp_jax.config import ExperimentConfig
 from mwcnp_jax.errors import MwcnpError
 from mwcnp_jax.norml import with_reference_algorithm
@@ -66,12 +68,17 @@ def parse_config(
     presets: dict[str, ExperimentConfig], argv: Sequence[str] | None, prog: str, default_preset: str = "paper"
 ) -> ExperimentConfig:
     """``--preset NAME`` (default ``default_preset``), ``--norml-config NAME`` (see
-    ``ExperimentConfig.norml_config``), then tyro flags for the config fields."""
+    ``ExperimentConfig.norml_config``), ``--no-compilation-cache`` (sets
+    ``MWCNP_JAX_COMPILATION_CACHE=0`` in this process, see :mod:`mwcnp_jax.compilation_cache`),
+    then tyro flags for the config fields."""
     argv = list(sys.argv[1:] if argv is None else argv)
     parser = argparse.ArgumentParser(prog=prog, add_help=False)
     parser.add_argument("--preset", default=default_preset)
     parser.add_argument("--norml-config", default=None)
+    parser.add_argument("--no-compilation-cache", action="store_true")
     known, rest = parser.parse_known_args(argv)
+    if known.no_compilation_cache:
+        os.environ[compilation_cache.ENV_SWITCH] = "0"
     if known.preset not in presets:
         fail(f"unknown preset {known.preset!r}; choose one of {', '.join(presets)}", status=2)
     if known.norml_config is not None:  # before tyro, so that --norml.* flags override it
@@ -91,7 +98,9 @@ def parse_config(
                 _preset_and_config(presets, known.preset, default_preset),
                 args=rest,
                 prog=prog,
-                description=f"Flags below show the values of preset {known.preset!r}.",
+                description=f"Flags below show the values of preset {known.preset!r}. "
+                "--no-compilation-cache: compile afresh, without the persistent compilation cache "
+                f"(default folder {compilation_cache.default_cache_dir()}).",
             )
     except ValueError as err:  # a config's own validation (e.g. a negative size)
         fail(str(err), status=2)
@@ -225,7 +234,9 @@ def entry_point(main: Callable[..., object]) -> Callable[..., object]:
 
 
 def run_main(cfg, run: Callable[[], object]) -> None:
-    """Run an experiment under ``cfg.prng_impl`` inside :func:`boundary`."""
+    """Run an experiment under ``cfg.prng_impl`` inside :func:`boundary`, with the persistent
+    compilation cache on unless switched off (:func:`mwcnp_jax.compilation_cache.enable`)."""
+    compilation_cache.enable()
     with boundary(), default_prng(cfg.prng_impl):
         run()
 

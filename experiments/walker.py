@@ -68,15 +68,13 @@ H200 = ExperimentConfig(
 
 # The paper's scale: 1000-step episodes. The dataset keeps one rollout per phase of every 100th
 # iteration in float16 (2 x 40 task batches of 2 x 1000 steps per seed: 12.5 MiB, 37.6 MiB for
-# 3 seeds), so what a resumed run carries between chunks stays small. The evaluation takes 10
-# target tasks per call, so that it fits one H100 after 3-seed meta-training (benchmarks/RESULTS.md,
-# time to result).
+# 3 seeds), so what a resumed run carries between chunks stays small. The evaluation takes as many
+# target tasks per call (at most 25) as fit the device's free memory.
 PAPER = dataclasses.replace(
     H200,
     out=Path("runs/walker"),
     env=WalkerEnv(horizon=1000),
     norml=dataclasses.replace(WALKER_NORML, log_every_iterations=100, log_dtype="float16"),
-    eval=EvalConfig(tasks_per_batch=10),
 )
 
 PRESETS = {

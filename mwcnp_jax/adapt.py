@@ -69,8 +69,9 @@ class EvalConfig:
     reads: 5 or 50 steps in the cart-pole settings, the paper's "roll-out lengths of 5 and 50"
     read literally; the whole horizon where a setting reads the whole real rollout)."""
     tasks_per_batch: int = 25
-    """Target tasks evaluated per compiled call (the progress bar advances per batch); 0: all
-    target tasks in one call. With ``threefry2x32`` keys (the experiments' default) a task's
+    """The most target tasks evaluated per compiled call (the progress bar advances per batch);
+    0: all target tasks in one call. Fewer are taken where that many would not fit the device's
+    free memory, or run out of it (``pipeline.evaluate_stage``). With ``threefry2x32`` keys (the experiments' default) a task's
     draws do not depend on the batch; with ``rbg`` they do, so an ``rbg`` result is reproduced
     with the same value (earlier runs evaluated all target tasks in one call: 0)."""
 

@@ -4,11 +4,13 @@ A stage compiles its jitted chunk before the first call (``jax.jit(f).lower(*arg
 which the call then finds in jit's cache) and reads the compiled program's buffer sizes (arguments,
 outputs, temporaries: XLA's buffer assignment from the shapes). Free memory is the host's
 ``MemAvailable`` (``/proc/meminfo``) on a CPU, and ``bytes_limit - bytes_in_use`` of the
-fullest accelerator otherwise. Where neither is known, nothing is checked.
+fullest accelerator otherwise; the environment variable ``MWCNP_JAX_FREE_BYTES`` (an integer)
+replaces both (a fake budget, for tests). Where none is known, nothing is checked.
 """
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 from typing import Any
 
@@ -17,6 +19,9 @@ import jax
 from mwcnp_jax.errors import MwcnpError
 
 GIB = 2.0**30
+
+FREE_BYTES_ENV = "MWCNP_JAX_FREE_BYTES"
+"""The environment variable that, set to an integer, is the free memory every check assumes."""
 
 
 class MemoryBudgetError(MwcnpError, RuntimeError):
@@ -36,7 +41,14 @@ def host_available_bytes(meminfo: Path = Path("/proc/meminfo")) -> int | None:
 
 def available_bytes(devices: list) -> int | None:
     """Free memory for one program on ``devices``: on CPUs the host's, shared by all of them;
-    on accelerators the smallest free amount of any one device (a program runs on each)."""
+    on accelerators the smallest free amount of any one device (a program runs on each).
+    ``MWCNP_JAX_FREE_BYTES``, where set, is returned instead (``ValueError`` if not an integer)."""
+    fake = os.environ.get(FREE_BYTES_ENV)
+    if fake is not None:
+        try:
+            return int(fake)
+        except ValueError:
+            raise ValueError(f"{FREE_BYTES_ENV} must be an integer number of bytes, got {fake!r}") from None
     if all(d.platform == "cpu" for d in devices):
         return host_available_bytes()
     free = []
@@ -75,3 +87,8 @@ def check_memory(fn, args: tuple, what: str, advice: str, devices: list | None =
             f"{what} needs about {needed / GIB:.2f} GiB of memory, "
             f"{free / GIB:.2f} GiB is free on {devices[0].platform}; {advice}"
         )
+
+
+def is_out_of_memory(err: BaseException) -> bool:
+    """Whether ``err`` is XLA's out-of-memory error (``RESOURCE_EXHAUSTED``) of a device."""
+    return isinstance(err, jax.errors.JaxRuntimeError) and "RESOURCE_EXHAUSTED" in str(err)

@@ -43,7 +43,7 @@ from mwcnp_jax.data import DatasetWriter, check_meta, load_dataset
 from mwcnp_jax.envs.base import Environment
 from mwcnp_jax.errors import MwcnpError
 from mwcnp_jax.io import FileFormatError, atomic_write_json, atomic_write_text, read_json, sha256_bytes
-from mwcnp_jax.memory import check_memory
+from mwcnp_jax.memory import GIB, available_bytes, check_memory, is_out_of_memory, needed_bytes
 from mwcnp_jax.norml import MetaTrainer, NormlConfig
 from mwcnp_jax.progress import RunProgress
 from mwcnp_jax.rollout import stack_trees
@@ -626,8 +626,12 @@ def evaluate_stage(
     identity: dict | None = None,
     share: tuple[int, int] = (0, 1),
 ) -> dict[str, TaskEvaluation]:
-    """Adapt and evaluate on the target tasks for every setting and seed, in batches of
-    ``eval_cfg.tasks_per_batch`` target tasks.
+    """Adapt and evaluate on the target tasks for every setting and seed, in batches of at most
+    ``eval_cfg.tasks_per_batch`` target tasks: fewer where a batch of that size would not fit
+    the device's free memory (:func:`fitting_batch_size`, from the compiled program's memory
+    analysis), and fewer again when a batch runs out of device memory (XLA's
+    ``RESOURCE_EXHAUSTED``, :func:`smaller_batch_size`): the stage starts over at the smaller
+    size, loading the stored batches whose tasks and size it plans again, computing the others.
 
     -> ``{setting: TaskEvaluation}`` with leaves ``[seeds, tasks, eval_seeds, ...]``; without
     ``keep_rollouts`` its rollouts (``real``, ``imagined``, ``evaluated``) are ``None``, and only
@@ -642,10 +646,98 @@ def evaluate_stage(
     modulo N; where another share's batch is not stored, :class:`EvaluationShareStored` is raised
     once this share's are.
     """
-    target_ids = np.asarray(env.target_task_ids)
-    size, batches = task_batches(len(target_ids), eval_cfg.tasks_per_batch, 1 if mesh is None else mesh.size)
+    n_tasks, multiple = len(env.target_task_ids), 1 if mesh is None else mesh.size
     keys = seed_keys(seeds, Stage.EVALUATE)
     evaluate = batch_evaluator(env, norml_cfg, cnp_cfg, eval_cfg, len(seeds), mesh, keep_rollouts)
+    per_batch = fitting_batch_size(
+        evaluate, (meta_params, cnp_model, keys), n_tasks, eval_cfg.tasks_per_batch, multiple
+    )
+    while True:
+        log.info("evaluation: %d of %d target tasks per call", task_batches(n_tasks, per_batch)[0], n_tasks)
+        try:
+            return _evaluate_in_batches(
+                env, evaluate, per_batch, meta_params, cnp_model, keys, settings, mesh, store, identity, share
+            )
+        except jax.errors.JaxRuntimeError as err:
+            smaller = smaller_batch_size(n_tasks, per_batch)
+            if not is_out_of_memory(err) or smaller is None:
+                raise
+            log.warning(
+                "evaluation ran out of device memory at %d tasks per call; %d next", per_batch, smaller
+            )
+            per_batch = smaller
+
+
+def batch_size_candidates(n_tasks: int, per_batch: int) -> list[int]:
+    """Tasks per evaluation call to try, largest first: ``per_batch`` (0: all ``n_tasks``), then
+    for each count of batches from the one it makes the smallest even size, where smaller (100
+    tasks from 25: 25, 20, 17, 15, 13, 12, 10, 9, ..., 1; 30 from 25: 25, 15, 10, ...)."""
+    first = n_tasks if per_batch <= 0 else min(per_batch, n_tasks)
+    sizes = [first]
+    for n_batches in range(-(-n_tasks // first), n_tasks + 1):
+        size = -(-n_tasks // n_batches)
+        if size < sizes[-1]:
+            sizes.append(size)
+    return sizes
+
+
+def smaller_batch_size(n_tasks: int, per_batch: int) -> int | None:
+    """The next size below ``per_batch`` among :func:`batch_size_candidates` after an
+    out-of-memory error, about half (at least one smaller), or None at 1."""
+    first, *smaller = batch_size_candidates(n_tasks, per_batch)
+    if not smaller:
+        return None
+    return next((size for size in smaller if size <= first // 2), smaller[-1])
+
+
+def fitting_batch_size(evaluate, models: tuple, n_tasks: int, per_batch: int, multiple: int = 1) -> int:
+    """The largest of :func:`batch_size_candidates` whose compiled :func:`batch_evaluator` call
+    (``models``: its first three arguments) fits the free memory (:mod:`mwcnp_jax.memory`, with a
+    tenth kept free), each size after the first chosen from the last estimate scaled to the batch;
+    ``per_batch``'s size (0: all tasks) where free memory is not known. The compiles are the ones
+    the calls would do (jit's cache serves them)."""
+    candidates = batch_size_candidates(n_tasks, per_batch)
+    devices = jax.devices()
+    free = available_bytes(devices)
+    if free is None:
+        return per_batch
+    budget = 0.9 * free
+    i = 0
+    while True:
+        size = task_batches(n_tasks, candidates[i], multiple)[0]
+        compiled = evaluate.lower(*models, 0, jnp.zeros(size, jnp.int32), 0).compile()
+        needed = needed_bytes(compiled, devices)
+        if needed <= budget or i == len(candidates) - 1:
+            if needed > budget:
+                log.warning(
+                    "evaluation: 1 task per call needs about %.2f GiB, %.2f GiB free",
+                    needed / GIB,
+                    free / GIB,
+                )
+            return candidates[i] if i else per_batch
+        scaled = [
+            j for j in range(i + 1, len(candidates)) if needed * candidates[j] / candidates[i] <= budget
+        ]
+        i = scaled[0] if scaled else len(candidates) - 1
+
+
+def _evaluate_in_batches(
+    env: Environment,
+    evaluate,
+    per_batch: int,
+    meta_params,
+    cnp_model,
+    keys: jax.Array,
+    settings: tuple[Setting, ...],
+    mesh,
+    store: Path | None,
+    identity: dict | None,
+    share: tuple[int, int],
+) -> dict[str, TaskEvaluation]:
+    """:func:`evaluate_stage` in batches of ``per_batch`` target tasks (0: all) with the jitted
+    ``evaluate`` of :func:`batch_evaluator`."""
+    target_ids = np.asarray(env.target_task_ids)
+    size, batches = task_batches(len(target_ids), per_batch, 1 if mesh is None else mesh.size)
 
     output_shapes = functools.cache(lambda: batch_output_shapes(evaluate, meta_params, cnp_model, keys, size))
 
