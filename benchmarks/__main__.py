@@ -1,8 +1,14 @@
-"""Run the benchmark suite: ``python -m benchmarks [--quick] [--out DIR] [--only NAME ...]``."""
+"""Run the benchmark suite: ``python -m benchmarks [--quick] [--out DIR] [--only NAME ...]``.
+
+``--quick`` is a smoke run: small sizes, one repeat, and XLA's LLVM optimisation off
+(``--xla_backend_optimization_level=0`` added to ``XLA_FLAGS`` unless it names a level), so that
+it compiles sooner; its timings are not comparable with a full run's.
+"""
 
 from __future__ import annotations
 
 import importlib
+import os
 import time
 import traceback
 
@@ -26,9 +32,15 @@ def main() -> int:
         help="measurements per entry point in compile_times (default: 1 quick, 2 full)",
     )
     args = p.parse_args()
+    if args.quick and "xla_backend_optimization_level" not in os.environ.get("XLA_FLAGS", ""):
+        # read when the backend starts (common.hardware() below), not when jax is imported
+        os.environ["XLA_FLAGS"] = (
+            f"{os.environ.get('XLA_FLAGS', '')} --xla_backend_optimization_level=0".strip()
+        )
     hw = common.hardware()
     print(
-        f"hardware: {hw['label']}; versions: {common.versions()}; load {hw['load_average_1min']:.1f}",
+        f"hardware: {hw['label']}; versions: {common.versions()}; load {hw['load_average_1min']:.1f}; "
+        f"XLA_FLAGS={os.environ.get('XLA_FLAGS', '')!r}",
         flush=True,
     )
     failed = []

@@ -372,7 +372,7 @@ def time_variant(
 
 def run(quick: bool = False, out=common.DEFAULT_OUT) -> dict:
     gpu = common.on_gpu()
-    sizes = [64, 256] if quick else [64, 256, 1024, 4096]
+    sizes = [64] if quick else [64, 256, 1024, 4096]
     repeats = 3 if quick else (20 if gpu else 5)
     record: dict = {
         "n_context": N_CONTEXT,
@@ -480,6 +480,8 @@ def run(quick: bool = False, out=common.DEFAULT_OUT) -> dict:
     ]
     if not gpu:  # bf16 matmuls are emulated on this CPU: not informative, and slow
         variants = [v for v in variants if "bf16" not in v[0] and "bfloat16" not in v[0]]
+    if quick:  # a smoke run: the library and one variant
+        variants = variants[:1] + variants[3:4]
     results, rows = [], []
     for label, fn, split, nbytes in variants:
         t = fn()

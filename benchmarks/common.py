@@ -18,7 +18,9 @@ from experiments.cli import entry_point
 from mwcnp_jax import provenance
 from mwcnp_jax.provenance import command
 
-DEFAULT_OUT = Path(__file__).resolve().parent / "results"
+DEFAULT_OUT = Path(__file__).resolve().parents[1] / "runs" / "benchmarks"
+"""Where the JSON records go without ``--out``: ``runs/benchmarks/``, git-ignored (the committed
+records are in ``benchmarks/results/``: ``--out benchmarks/results``)."""
 
 
 def on_gpu() -> bool:
@@ -112,6 +114,7 @@ def write_record(out_dir: Path, name: str, record: dict, quick: bool) -> Path:
         "command": command(),
         "hardware": hardware(),
         "versions": versions(),
+        "xla_flags": os.environ.get("XLA_FLAGS", ""),
         "time_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
         **record,
     }

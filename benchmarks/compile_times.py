@@ -87,6 +87,8 @@ def measure(name: str, quick: bool, repeats: int) -> dict:
 def run(quick: bool = False, out=common.DEFAULT_OUT, repeats: int | None = None) -> dict:
     repeats = repeats or (1 if quick else 2)
     original = jax.config.jax_default_prng_impl
+    cache_on = jax.config.jax_enable_compilation_cache
+    jax.config.update("jax_enable_compilation_cache", False)  # a persistent cache would serve the compiles
     results, rows = [], []
     try:
         for impl in ("rbg",) if quick else ("threefry2x32", "rbg"):
@@ -107,6 +109,7 @@ def run(quick: bool = False, out=common.DEFAULT_OUT, repeats: int | None = None)
                 print(f"[compile_times] {name} ({impl}): {r['total_median_s']:.2f} s", flush=True)
     finally:
         jax.config.update("jax_default_prng_impl", original)
+        jax.config.update("jax_enable_compilation_cache", cache_on)
     record = {"repeats": repeats, "results": results}
     record["table"] = common.print_table(
         f"compile times, point env ({common.hardware()['label']}), median of {repeats}",

@@ -109,7 +109,7 @@ def run(quick: bool = False, out=common.DEFAULT_OUT) -> dict:
     gpu = common.on_gpu()
     point, walker = mw.make("point"), WalkerDims()
     if quick:
-        cases = [(point, 10, 25, 10), (point, 100, 25, 10), (walker, 10, 24, 100)]
+        cases = [(point, 10, 25, 10), (walker, 10, 24, 20)]
     else:
         cases = [
             (point, 10, 25, 10),

@@ -278,7 +278,7 @@ def run(quick: bool = False, out=common.DEFAULT_OUT) -> dict:
     once = jax_step_timer(env, base_cfg, host_log=False)
     compile_s = compile_seconds(once)
     jax_t = common.time_call(once, repeats=repeats * 3)
-    ref_t = time_reference(env, base_cfg, repeats=3 if quick else 7)
+    ref_t = time_reference(env, base_cfg, repeats=1 if quick else 7, warmup=0 if quick else 2)
     n_steps = steps_per_iteration(env, base_cfg)
     ratio = ref_t["median_s"] / jax_t["median_s"]
     record["reference_config"] = {
@@ -310,7 +310,7 @@ def run(quick: bool = False, out=common.DEFAULT_OUT) -> dict:
     )
 
     # 2. sweep over tasks per iteration
-    counts = [10, 100] if quick else ([10, 100, 1000, 4096, 16384] if gpu else [10, 100, 1000])
+    counts = [10] if quick else ([10, 100, 1000, 4096, 16384] if gpu else [10, 100, 1000])
     sweep, rows = [], []
     for n in counts:
         cfg = dataclasses.replace(base_cfg, tasks_per_iteration=n)
@@ -398,9 +398,9 @@ def run(quick: bool = False, out=common.DEFAULT_OUT) -> dict:
     once = jax_step_timer(cp_env, cp_cfg, host_log=False)
     first = compile_seconds(once)
     t = common.time_call(once, repeats=3 if quick else 5)
-    reps = 2 if quick else 3
-    ref_init = time_reference(cp_env, cp_cfg, repeats=reps, warmup=1)
-    ref_full = time_reference(cp_env, cp_cfg, repeats=reps, warmup=1, terminate=False)
+    reps, warmup = (1, 0) if quick else (3, 1)
+    ref_init = time_reference(cp_env, cp_cfg, repeats=reps, warmup=warmup)
+    ref_full = time_reference(cp_env, cp_cfg, repeats=reps, warmup=warmup, terminate=False)
     rate = steps_per_iteration(cp_env, cp_cfg) / t["median_s"]
     record["cartpole"] = {
         "config": dataclasses.asdict(cp_cfg),
