@@ -38,7 +38,7 @@ class WalkerDims(Environment):
     act_dim: int = 6
     horizon: int = 1000
 
-    n_tasks = 1
+    n_tasks = 2  # one target task, one left for meta-training (validate)
     target_task_ids = (0,)
 
     def task_params(self, task_ids):
