@@ -117,3 +117,14 @@ def test_the_step_table_lists_every_default_run():
         assert expected in names
     walker = next(s for s in gpu_all.STEPS if s.name == "walker_paper_3")
     assert walker.args[:4] == ("--preset", "paper", "--seeds", "3") and walker.min_slice_s is not None
+
+
+@pytest.mark.slow
+def test_a_tiny_experiment_step_runs_through_the_script(tmp_path):
+    tiny = ("--norml.n-iterations", "2", "--meta-chunk-iterations", "1", "--norml.tasks-per-iteration", "2")
+    tiny += ("--norml.rollouts-per-task", "2", "--cnp.n-steps", "20", "--cnp.steps-per-chunk", "10")
+    plan = (gpu_all.experiment("point_tiny", "point", "quick", 1, estimate_s=60, extra=tiny),)
+    assert gpu_all.main(["--out", str(tmp_path), "--device", "cpu"], plan) == 0
+    row = json.loads((tmp_path / "cpu" / "table.json").read_text())["steps"]["point_tiny"]
+    assert row["status"] == "done" and set(row["stage_seconds"]) >= {"meta_train", "cnp_train", "evaluate"}
+    assert (tmp_path / "cpu" / "runs" / "point_tiny" / "results.md").exists()
