@@ -17,6 +17,11 @@ is killed), and continued by the next command, its wall time summed over the seg
 rerun from the start and are started only when their estimate fits what is left. Steps that do
 not fit are skipped; the command goes on to the next.
 
+The run folders stay in ``--out``: a command that continues a step needs the folder the last one
+wrote (on a machine kept between commands, a git-ignored folder such as ``runs/gpu_all``; copy
+the tables out after each command). Exit status: 0 when every chosen step is done, 1 when one
+failed, 3 when some are left; bad input: one line on stderr, status 2.
+
 To add a step, append a row to :data:`STEPS` (:func:`experiment` for an experiment preset).
 """
 
@@ -77,6 +82,7 @@ STEPS: tuple[Step, ...] = (
     experiment("point", "point", "paper", 1, estimate_s=60),
     experiment("cartpole_paper_3", "cartpole", "paper", 3, estimate_s=600),
     experiment("cartpole_paper_5", "cartpole", "paper", 5, estimate_s=600),
+    experiment("cartpole_clipped_3", "cartpole", "clipped", 3, estimate_s=900),
     Step(
         "walker_meta_iteration",
         "benchmarks.walker_meta_iteration",
