@@ -7,7 +7,7 @@ context + 32 targets, on a synthetic point dataset), ``CNPTrainer.step``, and ``
 over the 10 target tasks with the default ``EvalConfig`` (25 adaptation rollouts, 25 evaluation
 rollouts, 5 seeds). Lowering (tracing to StableHLO) and XLA compilation are timed separately,
 under the two PRNG implementations (``threefry2x32``, JAX's default, and ``rbg``, the
-experiments' default; ``--quick``: ``rbg`` only and smaller chunks); ``jax.clear_caches()`` runs before each measurement so nothing is reused.
+experiments' default; ``--quick``: ``rbg`` only, the steps and the evaluation, no chunked runs); ``jax.clear_caches()`` runs before each measurement so nothing is reused.
 
     python -m benchmarks.compile_times [--quick] [--out DIR]
 """
@@ -93,7 +93,9 @@ def run(quick: bool = False, out=common.DEFAULT_OUT, repeats: int | None = None)
     try:
         for impl in ("rbg",) if quick else ("threefry2x32", "rbg"):
             jax.config.update("jax_default_prng_impl", impl)
-            for name in entry_points(quick):
+            # a smoke run leaves out the chunked runs, which scan the steps measured beside them
+            names = [n for n in entry_points(quick) if not (quick and ".run (" in n)]
+            for name in names:
                 r = measure(name, quick, repeats)
                 r["prng_impl"] = impl
                 results.append(r)

@@ -68,9 +68,9 @@ def _cnp(n_seeds: int, n_steps: int, repeats: int) -> dict:
 def run(quick: bool = False, out=common.DEFAULT_OUT) -> dict:
     """Measure every (stage, N); the record is rewritten after each, so a cut-off run keeps its
     rows. The largest N of each stage is measured right after N = 1."""
-    seed_counts = (1, 2) if quick else (1, 2, 4, 8)
+    seed_counts = (2,) if quick else (1, 2, 4, 8)
     n_iterations, n_steps, repeats = (2, 20, 1) if quick else (20, 200, 3)
-    order = (seed_counts[0], seed_counts[-1], *seed_counts[1:-1])
+    order = tuple(dict.fromkeys((seed_counts[0], seed_counts[-1], *seed_counts[1:-1])))
     stages = (("meta-train", _meta, n_iterations), ("cnp", _cnp, n_steps))
     records = []
     for n_seeds in order:
