@@ -51,7 +51,7 @@ def enable(cache_dir: Path | None = None) -> Path | None:
         return None
     import jax
 
-    configured = jax.config.jax_compilation_cache_dir
+    configured = jax.config.values["jax_compilation_cache_dir"]
     if configured:
         return Path(configured)
     path = Path(cache_dir) if cache_dir is not None else default_cache_dir()
