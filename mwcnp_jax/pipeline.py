@@ -892,7 +892,7 @@ def _computed_batch(evaluate, args: tuple, n_kept: int, saved_as: tuple[Path, di
     """``evaluate(*args)`` on the host, cut to its first ``n_kept`` tasks (the rest pad the
     batch); with ``saved_as = (path, meta, computed_by)``, saved to ``path`` with ``meta`` and
     ``"computed"``: ``computed_by`` (:func:`_computed_by`) and the batch's seconds (its compile
-    included)."""
+    included unless :func:`fitting_batch_size` compiled it before)."""
     start = time.perf_counter()
     part = jax.tree_util.tree_map(lambda x: x[:, :n_kept], to_host(evaluate(*args)))
     if saved_as is not None:
