@@ -19,9 +19,10 @@ ENV_SWITCH = "MWCNP_JAX_COMPILATION_CACHE"
 """The environment variable that turns the default cache off: ``0``, ``false``, ``no`` or
 ``off`` (any case)."""
 
-MIN_COMPILE_TIME_S = 0.5
-"""Programs that compile in less than this many seconds are not written to the cache (JAX's own
-default is 1 s), unless ``JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS`` says otherwise."""
+MIN_COMPILE_TIME_S = 0.0
+"""Programs that compile in less than this many seconds are not written to the cache: 0, every
+program is (JAX's own default is 1 s), unless ``JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS``
+says otherwise."""
 
 
 def default_cache_dir() -> Path:
