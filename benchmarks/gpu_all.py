@@ -80,9 +80,9 @@ def experiment(
 
 STEPS: tuple[Step, ...] = (
     experiment("point", "point", "paper", 1, estimate_s=60),
-    experiment("cartpole_paper_3", "cartpole", "paper", 3, estimate_s=600),
-    experiment("cartpole_paper_5", "cartpole", "paper", 5, estimate_s=600),
-    experiment("cartpole_clipped_3", "cartpole", "clipped", 3, estimate_s=900),
+    experiment("cartpole_paper_3", "cartpole", "paper", 3, estimate_s=200),
+    experiment("cartpole_paper_5", "cartpole", "paper", 5, estimate_s=200),
+    experiment("cartpole_tuned_5", "cartpole", "tuned", 5, estimate_s=200),
     Step(
         "walker_meta_iteration",
         "benchmarks.walker_meta_iteration",
