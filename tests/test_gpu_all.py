@@ -122,7 +122,16 @@ def test_the_step_table_lists_every_default_run():
 @pytest.mark.slow
 def test_a_tiny_experiment_step_runs_through_the_script(tmp_path):
     tiny = ("--norml.n-iterations", "2", "--meta-chunk-iterations", "1", "--norml.tasks-per-iteration", "2")
-    tiny += ("--norml.rollouts-per-task", "2", "--cnp.n-steps", "20", "--cnp.steps-per-chunk", "10")
+    tiny += (
+        "--norml.rollouts-per-task",
+        "2",
+        "--norml.log-rollouts-per-phase",
+        "1",
+        "--cnp.n-steps",
+        "20",
+        "--cnp.steps-per-chunk",
+        "10",
+    )
     plan = (gpu_all.experiment("point_tiny", "point", "quick", 1, estimate_s=60, extra=tiny),)
     assert gpu_all.main(["--out", str(tmp_path), "--device", "cpu"], plan) == 0
     row = json.loads((tmp_path / "cpu" / "table.json").read_text())["steps"]["point_tiny"]
