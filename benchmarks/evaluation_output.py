@@ -20,7 +20,8 @@ import numpy as np
 from benchmarks import common
 from experiments.cli import default_prng
 from mwcnp_jax.config import Stage
-from mwcnp_jax.pipeline import batch_evaluator, batch_output_shapes, initial_states, seed_keys, task_batches
+from mwcnp_jax.pipeline import batch_evaluator, batch_output_shapes, task_batches
+from mwcnp_jax.stage_state import initial_states, seed_keys
 
 SEEDS = (0, 1, 2)
 

@@ -376,8 +376,8 @@ def open_run(path: Path, config: dict, backend: str | None):
     with the Walker's physics engine ``env.backend`` replaced by ``backend`` where given (the
     same trained models, stepped by another engine)."""
     from mwcnp_jax.cnp import CNP
-    from mwcnp_jax.pipeline import load_finished_checkpoints
     from mwcnp_jax.runs import Run, config_sections, run_seeds
+    from mwcnp_jax.stage_state import load_finished_checkpoints
 
     if backend is not None:
         config = {**config, "env": {**config["env"], "backend": backend}}

@@ -37,7 +37,7 @@ from tqdm.auto import tqdm
 from mwcnp_jax import provenance, report
 from mwcnp_jax.adapt import METHODS, EvalConfig, Evaluator, TaskEvaluation
 from mwcnp_jax.checkpoint import load_checkpoint, read_checkpoint_meta, read_checkpoint_tree, save_checkpoint
-from mwcnp_jax.cnp import CNP, CNPConfig, CNPTrainer, Normalizer, fit_normalizer, to_device_dataset
+from mwcnp_jax.cnp import CNP, CNPConfig, CNPTrainer, fit_normalizer, to_device_dataset
 from mwcnp_jax.config import ExperimentConfig, ExperimentSpec, Setting, Stage
 from mwcnp_jax.data import DatasetWriter, check_meta, load_dataset
 from mwcnp_jax.envs.base import Environment
@@ -49,8 +49,18 @@ from mwcnp_jax.progress import RunProgress
 from mwcnp_jax.rollout import stack_trees
 from mwcnp_jax.run_folder import RunFolderError, RunFolderLock, check_output_path, claim_run_folder, clear_run
 from mwcnp_jax.runs import check_record_fields
-from mwcnp_jax.schemas import CHECKPOINT_META, check, config_schema, read_checked
+from mwcnp_jax.schemas import config_schema, read_checked
 from mwcnp_jax.sharding import available_devices, batch_mesh, check_precision, to_host
+from mwcnp_jax.stage_state import (
+    checkpoint_meta,
+    fold_all,
+    initial_cnp_state,
+    initial_meta_state,
+    load_finished_checkpoints,
+    seed_keys,
+    seed_map,
+    stage_chunks,
+)
 
 log = logging.getLogger("mwcnp_jax")
 
@@ -107,25 +117,6 @@ def read_config_record(path: Path, cfg: ExperimentConfig) -> dict:
     """A run's ``config.json``, checked against the schema of ``cfg``'s config type."""
     schema = config_schema(type(cfg), skip=VOLATILE_FIELDS, field_types={"env": type(cfg.env)})
     return read_checked(path, "run config", schema)
-
-
-def checkpoint_meta(path: Path, n_chunks: int) -> dict:
-    """The checked metadata of a stage's checkpoint of ``n_chunks`` chunks (file checked whole)."""
-    meta = check(read_checkpoint_meta(path), CHECKPOINT_META, f"checkpoint {path} metadata")
-    if meta["chunks_done"] > n_chunks:
-        raise FileFormatError(
-            f"checkpoint {path} metadata: $.chunks_done={meta['chunks_done']} "
-            f"exceeds this config's {n_chunks} chunks"
-        )
-    return meta
-
-
-def stage_chunks(cfg: ExperimentConfig) -> dict[str, int]:
-    """Chunks of each training stage: ``{checkpoint file name: n_chunks}``."""
-    return {
-        "meta.ckpt": cfg.norml.n_iterations // cfg.meta_chunk_iterations,
-        "cnp.ckpt": cfg.cnp.n_steps // cfg.cnp.steps_per_chunk,
-    }
 
 
 def dataset_expectations(env: Environment, norml_cfg: NormlConfig) -> dict:
@@ -289,41 +280,9 @@ def diagnostics_rows(
     return rows
 
 
-def seed_map(fn, n_seeds: int):
-    """``jax.vmap(fn)`` over a leading seed axis of every argument; for one seed, index and
-    re-stack instead, so a single-seed run computes exactly what the unbatched functions compute."""
-    if n_seeds > 1:
-        return jax.vmap(fn)
-
-    def single(*args):
-        first = lambda x: jax.tree_util.tree_map(lambda leaf: leaf[0], x)
-        out = fn(*map(first, args))
-        return jax.tree_util.tree_map(lambda leaf: leaf[None], out)
-
-    return single
-
-
-def seed_keys(seeds: tuple[int, ...], stage: Stage) -> jax.Array:
-    """``[seeds]`` root keys of one stage: ``fold_in(PRNGKey(seed), stage)``."""
-    return jnp.stack([jax.random.fold_in(jax.random.PRNGKey(s), stage) for s in seeds])
-
-
-def fold_all(keys: jax.Array, data: int) -> jax.Array:
-    return jax.vmap(lambda k: jax.random.fold_in(k, data))(keys)
-
-
 def dataset_dir(out: Path, seeds: tuple[int, ...], index: int) -> Path:
     """``out/dataset`` for a single-seed run, ``out/dataset/seed_<seed>`` for each of several."""
     return out / "dataset" if len(seeds) == 1 else out / "dataset" / f"seed_{seeds[index]}"
-
-
-def _initial_meta_state(trainer: MetaTrainer, seeds: tuple[int, ...]):
-    return seed_map(trainer.init, len(seeds))(fold_all(seed_keys(seeds, Stage.META_TRAIN), 0))
-
-
-def _initial_cnp_state(trainer: CNPTrainer, seeds: tuple[int, ...], normalizers: Normalizer):
-    """``normalizers`` with a leading ``[seeds]`` axis."""
-    return seed_map(trainer.init, len(seeds))(fold_all(seed_keys(seeds, Stage.CNP_TRAIN), 0), normalizers)
 
 
 def _resume(ckpt_path: Path, state, n_chunks: int, stage: str):
@@ -422,7 +381,7 @@ def meta_train_stage(
     root_keys = seed_keys(seeds, Stage.META_TRAIN)
     n_chunks = norml_cfg.n_iterations // chunk_iterations
     ckpt_path = out / "checkpoints" / "meta.ckpt"
-    initial = _initial_meta_state(trainer, seeds)
+    initial = initial_meta_state(trainer, seeds)
     state, done_chunks, history = _resume(ckpt_path, initial, n_chunks, "meta-train")
     writers = [
         DatasetWriter(
@@ -566,7 +525,7 @@ def cnp_stage(
     ckpt_path = out / "checkpoints" / "cnp.ckpt"
     n_chunks = cnp_cfg.n_steps // cnp_cfg.steps_per_chunk
     state, done_chunks, history = _resume(
-        ckpt_path, _initial_cnp_state(trainer, seeds, normalizers), n_chunks, "cnp"
+        ckpt_path, initial_cnp_state(trainer, seeds, normalizers), n_chunks, "cnp"
     )
     run = jax.jit(seed_map(lambda s, k, d: trainer.run(s, k, d, cnp_cfg.steps_per_chunk), n_seeds))
     if done_chunks < n_chunks:
@@ -992,17 +951,6 @@ def _field_default(cfg, dotted: str):
     return None
 
 
-def _finished_checkpoint(path: Path, template, n_chunks: int, stage: str):
-    meta = checkpoint_meta(path, n_chunks)
-    state, _ = load_checkpoint(path, template)
-    if meta["chunks_done"] != n_chunks:
-        raise RunFolderError(
-            f"{stage} in {path.parent.parent} is not finished "
-            f"({meta.get('chunks_done')} of {n_chunks} chunks)"
-        )
-    return state, meta
-
-
 def training_differences(saved: dict, wanted: dict, may_differ: tuple[str, ...] = ENGINE_FIELDS) -> list[str]:
     """The fields of two flattened training records (:func:`_training_fields`) that differ,
     sorted: every field either record has but those in ``may_differ`` (by default the physics
@@ -1034,37 +982,6 @@ def load_trained(src: Path, cfg: ExperimentConfig, seeds: tuple[int, ...]):
             "differ); only eval.* and the physics engine may change"
         )
     return load_finished_checkpoints(src, cfg.env, cfg.norml, cfg.cnp, seeds, stage_chunks(cfg))
-
-
-def initial_states(env: Environment, norml_cfg: NormlConfig, cnp_cfg: CNPConfig, seeds: tuple[int, ...]):
-    """The meta-training and CNP training states of ``seeds`` before training (leaves
-    ``[seeds, ...]``; the CNP's normalizer the identity): a run's checkpoints restore into them,
-    and ``jax.eval_shape`` of this gives their shapes without computing them."""
-    meta_state = _initial_meta_state(MetaTrainer(env, norml_cfg), seeds)
-    identity = Normalizer.identity(env.obs_dim, env.act_dim)
-    cnp_trainer = CNPTrainer(CNP(env.obs_dim, env.act_dim, cnp_cfg))
-    cnp_state = _initial_cnp_state(cnp_trainer, seeds, stack_trees([identity] * len(seeds)))
-    return meta_state, cnp_state
-
-
-def load_finished_checkpoints(
-    src: Path,
-    env: Environment,
-    norml_cfg: NormlConfig,
-    cnp_cfg: CNPConfig,
-    seeds: tuple[int, ...],
-    n_chunks: dict[str, int],
-):
-    """The finished checkpoints of run folder ``src`` (``n_chunks``: as :func:`stage_chunks`)
-    -> ``(meta params [seeds], CNP models [seeds], meta-training history, CNP history)``."""
-    meta_template, cnp_template = initial_states(env, norml_cfg, cnp_cfg, seeds)
-    meta_state, meta_meta = _finished_checkpoint(
-        src / "checkpoints" / "meta.ckpt", meta_template, n_chunks["meta.ckpt"], "meta-training"
-    )
-    cnp_state, cnp_meta = _finished_checkpoint(
-        src / "checkpoints" / "cnp.ckpt", cnp_template, n_chunks["cnp.ckpt"], "CNP training"
-    )
-    return meta_state.params, cnp_state.model, meta_meta["history"], cnp_meta["history"]
 
 
 def _evaluation_estimate(cfg: ExperimentConfig, meta_jsonl: Path) -> float | None:

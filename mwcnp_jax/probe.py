@@ -28,10 +28,10 @@ import numpy as np
 
 from mwcnp_jax.envs.base import Environment, PyTree
 from mwcnp_jax.norml import NormlConfig, make_networks
-from mwcnp_jax.pipeline import initial_states
 from mwcnp_jax.report import lower_is_better, metric_values, paired_difference
 from mwcnp_jax.rollout import episode_return, real_rollout
 from mwcnp_jax.runs import Run, run_seeds
+from mwcnp_jax.stage_state import initial_states
 
 DEFAULT_SCALES = (1.0, 1.5, 2.0, 3.0)
 OFFSET_POLICY = "theta + e"

@@ -16,6 +16,7 @@ from mwcnp_jax.envs import env_class
 from mwcnp_jax.envs.base import Environment
 from mwcnp_jax.io import FileFormatError, read_json
 from mwcnp_jax.norml import MetaParams, NormlConfig
+from mwcnp_jax.stage_state import load_finished_checkpoints, stage_chunks
 
 
 class Run(NamedTuple):
@@ -143,8 +144,6 @@ def load_run(path: str | Path, env_overrides: dict | None = None) -> Run:
     replaces fields of the ``env`` section before the env is built (``{"backend": "auto"}``: the
     Walker's physics engine; ``config`` keeps the file's values). A folder that holds no run raises :class:`~mwcnp_jax.run_folder.RunFolderError`, a ``config.json`` one
     cannot use :class:`FileFormatError`."""
-    from mwcnp_jax.pipeline import load_finished_checkpoints, stage_chunks  # pipeline imports this package
-
     path = Path(path)
     config, cfg = read_run_config(path, env_overrides)
     env, norml, cnp_cfg = cfg.env, cfg.norml, cfg.cnp

@@ -18,7 +18,8 @@ from test_adapt import (
 
 from mwcnp_jax import memory, pipeline
 from mwcnp_jax.config import Stage
-from mwcnp_jax.pipeline import batch_evaluator, batch_size_candidates, seed_keys, smaller_batch_size
+from mwcnp_jax.pipeline import batch_evaluator, batch_size_candidates, smaller_batch_size
+from mwcnp_jax.stage_state import seed_keys
 
 
 def test_batch_size_candidates_split_the_tasks_evenly_from_the_largest():
