@@ -98,6 +98,10 @@ STEPS: tuple[Step, ...] = (
         about="benchmarks.walker_throughput --backends mjx warp (env steps/s against tasks)",
     ),
     experiment("walker_h200_5", "walker", "h200", 5, estimate_s=900, min_slice_s=240),
+    experiment("walker_tuned_5", "walker", "tuned", 5, estimate_s=1500, min_slice_s=240),
+    experiment(
+        "cartpole_tuned_5_seeds5-9", "cartpole", "tuned", 5, estimate_s=200, extra=("--seed", "5")
+    ),
     experiment("walker_paper_3", "walker", "paper", 3, estimate_s=1500, min_slice_s=240),
 )
 """The steps, in the order they run."""

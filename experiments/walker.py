@@ -9,7 +9,9 @@ rate (``offset_lr_scale=0.1``), chosen by ``python -m experiments.walker_search`
 rate ``e`` became the meta-update again and did the whole adaptation (results/README.md).
 
 Presets: ``paper``: 1000-step episodes, the scale the paper's returns suggest; ``h200``: 200-step
-episodes (PEARL / ProMP); ``h200_full_offset_lr``: the setup of the committed
+episodes (PEARL / ProMP); ``tuned``: ``h200`` with the cart-pole's stronger outer update (the
+reference step at a constant outer rate, not one decayed to 0) over 600 iterations, logging every
+third iteration's rollouts so that the dataset keeps the size of ``h200``'s; ``h200_full_offset_lr``: the setup of the committed
 ``results/walker_h100`` run (200-step episodes, ``e`` at the full outer rate).
 """
 
@@ -80,6 +82,14 @@ PAPER = dataclasses.replace(
 PRESETS = {
     "paper": PAPER,
     "h200": H200,
+    "tuned": dataclasses.replace(
+        H200,
+        out=Path("runs/walker_tuned"),
+        norml=dataclasses.replace(
+            WALKER_NORML, lr_schedule="constant", n_iterations=600, log_every_iterations=3
+        ),
+        meta_chunk_iterations=30,
+    ),
     "h200_full_offset_lr": dataclasses.replace(
         H200,
         out=Path("runs/walker_h200_full_offset_lr"),
