@@ -74,7 +74,7 @@ def experiment(
         ("--preset", preset, "--seeds", str(seeds), "--out", "{run}", *extra),
         estimate_s,
         min_slice_s,
-        f"{env} --preset {preset}, {seeds} seed{'s' * (seeds > 1)}",
+        " ".join((f"{env} --preset {preset}, {seeds} seed{'s' * (seeds > 1)}", *extra)),
     )
 
 
@@ -99,8 +99,19 @@ STEPS: tuple[Step, ...] = (
     ),
     experiment("walker_h200_5", "walker", "h200", 5, estimate_s=900, min_slice_s=240),
     experiment("walker_tuned_5", "walker", "tuned", 5, estimate_s=1500, min_slice_s=240),
+    experiment("cartpole_tuned_5_seeds5-9", "cartpole", "tuned", 5, estimate_s=200, extra=("--seed", "5")),
     experiment(
-        "cartpole_tuned_5_seeds5-9", "cartpole", "tuned", 5, estimate_s=200, extra=("--seed", "5")
+        "walker_tuned_5_noise_0.25",
+        "walker",
+        "tuned",
+        5,
+        estimate_s=300,
+        extra=(
+            "--reuse-training-from",
+            "results/outer_update_gpu/walker_tuned",
+            "--eval.imagination-noise",
+            "0.25",
+        ),
     ),
     experiment("walker_paper_3", "walker", "paper", 3, estimate_s=1500, min_slice_s=240),
 )
