@@ -113,6 +113,14 @@ STEPS: tuple[Step, ...] = (
             "0.25",
         ),
     ),
+    Step(
+        "point_outer_search",
+        "experiments.outer_search",
+        ("point", "--out", "{run}", "--seeds", "2"),
+        estimate_s=1200,
+        min_slice_s=240,
+        about="experiments.outer_search point (2 seeds, 1000 iterations a candidate)",
+    ),
     experiment("walker_paper_3", "walker", "paper", 3, estimate_s=1500, min_slice_s=240),
 )
 """The steps, in the order they run."""

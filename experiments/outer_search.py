@@ -17,10 +17,12 @@ from __future__ import annotations
 
 import argparse
 import json
+import signal
 import subprocess
 import sys
 from collections.abc import Sequence
 from pathlib import Path
+from typing import IO
 
 import numpy as np
 
@@ -57,6 +59,7 @@ DEFAULT_ITERATIONS = {"point": 1000, "cartpole": 200, "walker": 100}
 CANDIDATES: dict[str, dict[str, tuple[str, ...]]] = {
     "point": {
         "reference": (),
+        "k1_constant": ("--norml.lr-schedule", "constant"),
         "k5_lr1.2e-3": ("--norml.outer-epochs", "5", "--norml.outer-lr", "1.2e-3"),
         "k5_kl0.01": ("--norml.outer-epochs", "5", "--norml.target-kl", "0.01"),
         "k3_lr2e-3": ("--norml.outer-epochs", "3", "--norml.outer-lr", "2e-3"),
@@ -154,6 +157,20 @@ def summary_table(record: dict) -> str:
     return "\n".join(lines) + "\n"
 
 
+def run_candidate(command: list[str], log: IO[str]) -> int:
+    """Run one candidate's experiment, its output appended to ``log``; on Ctrl-C (or the SIGINT a
+    budgeted caller sends) the experiment is stopped the same way, so that it keeps its finished
+    chunks and the next search resumes it, and the search exits with status 130."""
+    child = subprocess.Popen(command, stdout=log, stderr=subprocess.STDOUT)
+    try:
+        return child.wait()
+    except KeyboardInterrupt:
+        child.send_signal(signal.SIGINT)
+        child.wait()
+        print("error: interrupted; run the same command again to resume", file=sys.stderr)
+        raise SystemExit(130) from None
+
+
 @entry_point
 def main(argv: Sequence[str] | None = None) -> None:
     parser = argparse.ArgumentParser(
@@ -189,8 +206,8 @@ def main(argv: Sequence[str] | None = None) -> None:
         if (run / "results.json").exists():
             continue
         command = [sys.executable, "-m", f"experiments.{args.env}", *scale, *candidates[name], *extra]
-        with (args.out / f"{name}.log").open("w") as log:
-            code = subprocess.call([*command, "--out", str(run)], stdout=log, stderr=subprocess.STDOUT)
+        with (args.out / f"{name}.log").open("a") as log:
+            code = run_candidate([*command, "--out", str(run)], log)
         print(f"{name}: exit {code}", flush=True)
         if code:
             failed.append(name)
