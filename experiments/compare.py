@@ -20,19 +20,16 @@ from pathlib import Path
 from experiments.cli import EXPERIMENTS, entry_point, fail
 from mwcnp_jax.io import FileFormatError, read_json
 from mwcnp_jax.pipeline import stored_evaluation
-from mwcnp_jax.report import (
-    format_paired,
-    on_tasks,
-    paired_difference,
-    paired_rows,
-    partial_record,
-    per_task_by_row,
-)
+from mwcnp_jax.results.migrate import upgrade_results
+from mwcnp_jax.results.record import on_tasks, paired_rows, partial_record, per_task_by_row
+from mwcnp_jax.results.stats import paired_difference
+from mwcnp_jax.results.tables import format_paired
 from mwcnp_jax.schemas import RESULTS, read_checked
 
 
 def _finished_record(path: Path) -> dict:
-    """``path`` (a ``results.json``), checked against the results schema and its own task count."""
+    """``path`` (a ``results.json``), checked against the results schema and its own task count,
+    in the current shape (:func:`~mwcnp_jax.results.migrate.upgrade_results`)."""
     record = read_checked(path, "results", RESULTS)
     n_tasks = len(record["target_task_ids"])
     for i, row in enumerate(record["rows"]):
@@ -41,7 +38,7 @@ def _finished_record(path: Path) -> dict:
                 f"results {path}: $.rows[{i}].per_task has {len(row['per_task'])} "
                 f"values for {n_tasks} target tasks"
             )
-    return record
+    return upgrade_results(record)
 
 
 def _record(run: Path) -> tuple[dict, str]:

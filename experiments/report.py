@@ -4,7 +4,7 @@ Reads ``RUN/config.json`` and ``RUN/results.json`` (no training, no evaluation) 
 figure of the run's experiment that the record holds the data of into ``RUN/figures/``; figures of
 rollouts (the point trajectories) need the evaluation and are left as they are. Then prints the
 run's paired differences, recomputed from the stored per-task results with this version's pairs
-(``mwcnp_jax.report.paired_rows``: the methods' comparisons and how much of the adaptation comes
+(``mwcnp_jax.results.record.paired_rows``: the methods' comparisons and how much of the adaptation comes
 from data), so a run recorded before a pair was added shows it too. With ``--table`` it also
 rewrites ``RUN/results.md`` with them (``results.json`` is left as the run wrote it).
 """
@@ -19,6 +19,7 @@ from pathlib import Path
 from experiments.cli import default_prng, entry_point, fail
 from mwcnp_jax.envs.base import Environment
 from mwcnp_jax.io import FileFormatError, atomic_write_text, read_json
+from mwcnp_jax.results.migrate import upgrade_results
 from mwcnp_jax.runs import env_from_record
 from mwcnp_jax.schemas import RESULTS, check
 
@@ -35,7 +36,8 @@ def experiment_spec(env_name: str):
 
 def read_finished(run: Path) -> tuple[Environment, str, dict]:
     """The env (as ``load_run`` reads it: fields older versions wrote are left out), the PRNG
-    implementation and the ``results.json`` record of the finished run in ``run``."""
+    implementation and the ``results.json`` record (in the current shape,
+    :func:`~mwcnp_jax.results.migrate.upgrade_results`) of the finished run in ``run``."""
     config = read_json(run / "config.json", "run config")
     record = read_json(run / "results.json", "results")
     finished = isinstance(record, dict) and {"env", "metric", "rows", "target_task_ids"} <= record.keys()
@@ -49,7 +51,7 @@ def read_finished(run: Path) -> tuple[Environment, str, dict]:
             f"run config {run / 'config.json'}: its env section is not an environment's ({err})"
         ) from None
     check_results_tasks(record, tuple(env.target_task_ids), run / "results.json")
-    return env, config["prng_impl"], record
+    return env, config["prng_impl"], upgrade_results(record)
 
 
 def check_results_tasks(record: dict, target_task_ids: tuple[int, ...], path: Path) -> None:
@@ -72,10 +74,10 @@ def check_results_tasks(record: dict, target_task_ids: tuple[int, ...], path: Pa
 
 def redraw(run: Path, env: Environment, spec, prng_impl: str, record: dict) -> list[str]:
     """Redraw ``run``'s figures from its ``record`` -> the names of the figures drawn."""
-    from mwcnp_jax import report
+    from mwcnp_jax.results import figures
 
     with default_prng(prng_impl):  # the task parameters the figures are drawn against
-        return report.write_figures(env, spec, None, record, run / "figures")
+        return figures.write_figures(env, spec, None, record, run / "figures")
 
 
 def this_version() -> str:
@@ -91,11 +93,11 @@ def this_version() -> str:
 
 def rewrite_table(run: Path, spec, record: dict, paired: list[dict], version: str) -> Path:
     """Rewrite ``run/results.md`` from its ``record`` with ``paired`` (this version's paired rows,
-    ``report.paired_rows``), and say so at its end (``version``: :func:`this_version`)
+    ``paired_rows``), and say so at its end (``version``: :func:`this_version`)
     -> the path written."""
-    from mwcnp_jax import report
+    from mwcnp_jax.results.tables import markdown_table
 
-    table = report.markdown_table({**record, "paired": paired}, spec)
+    table = markdown_table({**record, "paired": paired}, spec)
     note = f"Table rewritten from results.json by `python -m experiments.report --table` at {version}."
     path = run / "results.md"
     atomic_write_text(path, f"{table.rstrip()}\n\n{note}\n")
@@ -114,7 +116,8 @@ def main(argv: Sequence[str] | None = None) -> None:
         help="also rewrite RUN/results.md with the recomputed paired differences",
     )
     args = parser.parse_args(argv)
-    from mwcnp_jax import report
+    from mwcnp_jax.results.record import paired_rows
+    from mwcnp_jax.results.tables import paired_lines
 
     version = this_version() if args.table else ""
     for run in args.runs:
@@ -122,7 +125,7 @@ def main(argv: Sequence[str] | None = None) -> None:
             env, prng_impl, record = read_finished(run)
             spec = experiment_spec(env.name)
             drawn = redraw(run, env, spec, prng_impl, record)
-            paired = report.paired_rows(record)
+            paired = paired_rows(record)
             table = rewrite_table(run, spec, record, paired, version) if args.table else None
         except (FileFormatError, ValueError, TypeError) as err:
             fail(f"{run}: {err}")
@@ -131,7 +134,7 @@ def main(argv: Sequence[str] | None = None) -> None:
                 f"{run}: cannot write {getattr(err, 'filename', None) or 'its files'} ({err.strerror or err})"
             )
         print(f"{run / 'figures'}: {', '.join(drawn)}")
-        print("\n".join(line for line in report.paired_lines(paired) if line))
+        print("\n".join(line for line in paired_lines(paired) if line))
         if table is not None:
             print(f"wrote {table}")
 

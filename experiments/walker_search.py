@@ -72,14 +72,15 @@ def by_group(row: dict, quantity: str) -> dict[str, float]:
 
 def analyse(cfg) -> dict:
     """The finished run of ``cfg`` -> its ``search.json`` record."""
-    from mwcnp_jax import report
+    from mwcnp_jax import methods
+    from mwcnp_jax.results.stats import paired_difference
 
     out = Path(cfg.out)
     record = json.loads((out / "results.json").read_text())
     per_task = {row["method"]: np.asarray(row["per_task"]) for row in record["rows"]}
     paired = {
-        f"{a} - {b}": report.paired_difference(per_task[a], per_task[b], cfg.spec.metric)
-        for a, b in (*report.DATA_PAIRS, ("NORML-1", "OFFSET"), ("MWCNP", "NORML-1"))
+        f"{a} - {b}": paired_difference(per_task[a], per_task[b], cfg.spec.metric)
+        for a, b in (*methods.pairs("from_data"), ("NORML-1", "OFFSET"), ("MWCNP", "NORML-1"))
     }
     diagnostics = last_diagnostics(out)
     return {

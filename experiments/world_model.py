@@ -396,15 +396,17 @@ def open_run(path: Path, config: dict, backend: str | None):
 
 
 def report(args: argparse.Namespace, command: str) -> Path:
+    from mwcnp_jax.adapt import EvalConfig
     from mwcnp_jax.io import read_json
+    from mwcnp_jax.results.migrate import upgrade_config
     from mwcnp_jax.world_model import K_STEPS
 
-    config = read_json(args.run / "config.json", "run config")
-    with default_prng(config.get("prng_impl", "threefry2x32")):
+    config = upgrade_config(read_json(args.run / "config.json", "run config"))
+    with default_prng(config["prng_impl"]):
         run = open_run(args.run, config, args.backend)
         horizon = run.env.horizon
         ks = tuple(sorted({min(k, horizon) for k in K_STEPS}))
-        base_noise = float(config.get("eval", {}).get("imagination_noise", 1.0))
+        base_noise = float(config["eval"].get("imagination_noise", EvalConfig.imagination_noise))
         noises = tuple(args.noises) if args.noises else tuple(dict.fromkeys((base_noise, 0.5, 0.25, 0.0)))
         context = args.context if args.context is not None else default_context(run.env.name)
         start = time.perf_counter()

@@ -7,7 +7,7 @@ model, and test-time adaptation.
 
 __version__ = "0.1.0"  # the one place the version is set (pyproject.toml reads it)
 
-from mwcnp_jax.adapt import METHODS, EvalConfig, Evaluator
+from mwcnp_jax.adapt import EvalConfig, Evaluator
 from mwcnp_jax.cnp import (
     CNP,
     CNPConfig,
@@ -19,6 +19,7 @@ from mwcnp_jax.cnp import (
 )
 from mwcnp_jax.data import DatasetError, DatasetWriter, OfflineDataset, load_dataset
 from mwcnp_jax.envs import ENV_NAMES, Environment, StepResult, make
+from mwcnp_jax.methods import METHODS, Method
 from mwcnp_jax.norml import (
     REFERENCE_CONFIGS,
     MetaParams,
@@ -44,6 +45,7 @@ __all__ = [
     "Environment",
     "EvalConfig",
     "METHODS",
+    "Method",
     "MetaParams",
     "MetaTrainState",
     "MetaTrainer",

@@ -1,21 +1,6 @@
-"""Test-time adaptation of the meta-policy, and its evaluation in the real target tasks.
-
-For one target task and one seed, every method starts from the same real data and is scored
-with the same evaluation noise:
-
-* ``PRE``: the meta-policy ``theta``, not adapted.
-* ``NORML-1``: one inner step from the first real rollout (or its first ``n`` transitions).
-* ``MWCNP``: the CNP is conditioned on that same real data, ``n_adaptation_rollouts - 1`` rollouts
-  are imagined in it from the real initial observation with the stochastic meta-policy, and the
-  inner step uses the real rollout plus the imagined ones.
-* ``ORACLE``: one inner step from ``n_adaptation_rollouts`` full real rollouts, sampled as in
-  meta-training (``norml.sampler``; the first episode of the first one is the real rollout above).
-* ``OFFSET``: ``theta + e``, the inner step without its data-dependent gradient term (a
-  diagnostic: how much of the adaptation the learned offset does alone; ``theta`` when the
-  variant has no offset).
-* ``DATA``: ``theta - alpha * grad``, NORML-1's inner step without the offset (a diagnostic: how
-  much of the adaptation the data-dependent term does alone; ``NORML-1`` when the variant has no
-  offset, ``theta`` for DR).
+"""Test-time adaptation of the meta-policy by every method of :mod:`mwcnp_jax.methods`, and
+its evaluation in the real target tasks: for one target task and one seed, every method starts
+from the same real data and is scored with the same evaluation noise.
 """
 
 from __future__ import annotations
@@ -27,8 +12,10 @@ from typing import ClassVar, Literal, NamedTuple, get_args
 import jax
 import jax.numpy as jnp
 
+from mwcnp_jax import methods
 from mwcnp_jax.cnp import CNP, CNPModel, ContextBatch, clip_to_support
 from mwcnp_jax.envs.base import Environment, PyTree
+from mwcnp_jax.methods import AdaptationData
 from mwcnp_jax.norml import MetaParams, NormlConfig, apply_inner_step, inner_step, make_networks
 from mwcnp_jax.ranges import check_ranges
 from mwcnp_jax.rollout import (
@@ -44,7 +31,6 @@ from mwcnp_jax.rollout import (
 )
 from mwcnp_jax.sharding import Mesh, constrain
 
-METHODS = ("PRE", "NORML-1", "MWCNP", "ORACLE", "OFFSET", "DATA")
 ImaginationLength = Literal["horizon", "context"]
 IMAGINATION_LENGTHS = get_args(ImaginationLength)
 
@@ -115,6 +101,16 @@ class TaskEvaluation(NamedTuple):
         return self._replace(real=None, imagined=None, evaluated=None)
 
 
+class Adaptation(NamedTuple):
+    """What :meth:`Evaluator.adapt` made for one (task, seed)."""
+
+    policies: dict  # method name -> policy params, in the order of mwcnp_jax.methods.METHODS
+    real: Transition  # [T] the real rollout the adaptation saw (mask cut to the context)
+    imagined: Transition  # [n_kept_imagined, T]
+    lengths: dict  # "real" / "imagined" -> [] mean episode length under the meta-policy
+    counts: jax.Array  # [2] int32 diverged steps and steps of the real adaptation rollouts
+
+
 def first_transitions(rollout: Transition, n: int | jax.Array | None) -> Transition:
     """Keep only the first ``n`` transitions valid (``None`` keeps the whole rollout; ``n`` may
     be traced, so one compiled evaluation serves every context size)."""
@@ -129,12 +125,6 @@ def as_context(rollouts: Transition) -> ContextBatch:
     return ContextBatch(
         flat(rollouts.obs, 1), flat(rollouts.action, 1), flat(rollouts.next_obs, 1), flat(rollouts.mask, 0)
     )
-
-
-def _pad_rollouts(rollouts: Transition, n: int) -> Transition:
-    """Pad ``[r, T]`` rollouts to ``[n, T]`` with masked-out copies (no effect on any loss)."""
-    pad = lambda x: jnp.concatenate([x, jnp.zeros((n - x.shape[0], *x.shape[1:]), x.dtype)])
-    return jax.tree_util.tree_map(pad, rollouts)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -199,43 +189,38 @@ class Evaluator:
         task_params: PyTree,
         key: jax.Array,
         n_context: int | jax.Array | None = None,
-    ):
-        """Adapt to one task by every method
-        -> ``(policies [methods], real [T], imagined, lengths, counts)``.
+    ) -> Adaptation:
+        """Adapt to one task by every method of :data:`mwcnp_jax.methods.METHODS`.
 
-        ``policies`` is the policy params of :data:`METHODS`, stacked on a leading axis. The three
-        adaptation batches are padded to one size so a single inner step is traced for all;
-        ``OFFSET`` and ``DATA`` are the two parts of NORML-1's step. ``counts [2]``: diverged
-        steps and steps of the real adaptation rollouts (:func:`physics_counts`).
+        The stepping methods' batches (each padded to ``n_adaptation_rollouts`` rollouts) share
+        one traced inner step; the others are built from ``theta`` and those steps.
         """
         env, norml_cfg = self.env, self.norml_cfg
         nets = make_networks(env, norml_cfg)
-        n = self.eval_cfg.n_adaptation_rollouts
         real, one_real, imagined, _ = self.adaptation_rollouts(
             meta_params, cnp_model, task_params, key, n_context
         )
-        mixed = jax.tree_util.tree_map(lambda a, b: jnp.concatenate([a, b]), one_real, imagined)
-
-        batches = stack_trees([_pad_rollouts(one_real, n), mixed, real])  # NORML-1, MWCNP, ORACLE
+        data = AdaptationData(real, one_real, imagined)
+        stepping = [m for m in methods.METHODS if m.batch is not None]
+        batches = stack_trees([m.batch(data) for m in stepping])
         parts = jax.vmap(lambda b: inner_step(nets, norml_cfg, meta_params, b, env.horizon))(batches)
+        steps = {
+            m.name: jax.tree_util.tree_map(operator.itemgetter(i), parts) for i, m in enumerate(stepping)
+        }
         theta = meta_params.policy
-        adapted = jax.vmap(apply_inner_step, in_axes=(None, 0))(theta, parts)
-        first = lambda tree: jax.tree_util.tree_map(lambda x: x[0], tree)
-        offset_only = jax.tree_util.tree_map(jnp.add, theta, first(parts.offset))
-        data_only = jax.tree_util.tree_map(jnp.subtract, theta, first(parts.step))  # NORML-1's data
-        policies = jax.tree_util.tree_map(  # in the order of METHODS
-            lambda pre, adapted_, offset_, data_: jnp.concatenate(
-                [pre[None], adapted_, offset_[None], data_[None]]
-            ),
-            theta,
-            adapted,
-            offset_only,
-            data_only,
-        )
+        policies = {
+            m.name: apply_inner_step(theta, steps[m.name]) if m.policy is None else m.policy(theta, steps)
+            for m in methods.METHODS
+        }
         keep = jax.tree_util.tree_map(lambda x: x[: self.eval_cfg.n_kept_imagined], imagined)
         lengths = {"real": mean_episode_length(real), "imagined": mean_episode_length(imagined)}
-        counts = physics_counts(env, real)
-        return policies, jax.tree_util.tree_map(lambda x: x[0], one_real), keep, lengths, counts
+        return Adaptation(
+            policies,
+            jax.tree_util.tree_map(lambda x: x[0], one_real),
+            keep,
+            lengths,
+            physics_counts(env, real),
+        )
 
     def evaluate_task(
         self,
@@ -247,9 +232,7 @@ class Evaluator:
     ) -> TaskEvaluation:
         """Adapt by every method and score each with the same evaluation keys (one task, one seed)."""
         adapt_key, eval_key = jax.random.split(key)
-        policies, real, imagined, lengths, adaptation_counts = self.adapt(
-            meta_params, cnp_model, task_params, adapt_key, n_context
-        )
+        adaptation = self.adapt(meta_params, cnp_model, task_params, adapt_key, n_context)
         nets = make_networks(self.env, self.norml_cfg)
         eval_keys = jax.random.split(eval_key, self.eval_cfg.n_eval_rollouts)
 
@@ -259,13 +242,16 @@ class Evaluator:
             first = jax.tree_util.tree_map(lambda x: x[0], rollouts)
             return jnp.mean(episode_return(rollouts)), first, physics_counts(self.env, rollouts)
 
-        returns, evaluated, counts = jax.vmap(score)(policies)
-        returns = {method: returns[i] for i, method in enumerate(METHODS)}
-        physics = {"adaptation": adaptation_counts, **{m: counts[i] for i, m in enumerate(METHODS)}}
-        evaluated = {
-            m: jax.tree_util.tree_map(operator.itemgetter(i), evaluated) for i, m in enumerate(METHODS)
-        }
-        return TaskEvaluation(returns, real, imagined, evaluated, lengths, physics)
+        names = list(adaptation.policies)
+        scored = jax.vmap(score)(stack_trees([adaptation.policies[m] for m in names]))  # one traced rollout
+        returns, evaluated, counts = (
+            {m: jax.tree_util.tree_map(operator.itemgetter(i), part) for i, m in enumerate(names)}
+            for part in scored
+        )
+        physics = {"adaptation": adaptation.counts, **counts}
+        return TaskEvaluation(
+            returns, adaptation.real, adaptation.imagined, evaluated, adaptation.lengths, physics
+        )
 
     def evaluate_tasks(
         self,

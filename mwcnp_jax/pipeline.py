@@ -34,8 +34,8 @@ import numpy as np
 from flax import serialization
 from tqdm.auto import tqdm
 
-from mwcnp_jax import provenance, report
-from mwcnp_jax.adapt import METHODS, EvalConfig, Evaluator, TaskEvaluation
+from mwcnp_jax import methods, provenance, report
+from mwcnp_jax.adapt import EvalConfig, Evaluator, TaskEvaluation
 from mwcnp_jax.checkpoint import load_checkpoint, read_checkpoint_meta, read_checkpoint_tree, save_checkpoint
 from mwcnp_jax.cnp import CNP, CNPConfig, CNPTrainer, fit_normalizer, to_device_dataset
 from mwcnp_jax.config import ExperimentConfig, ExperimentSpec, Setting, Stage
@@ -1000,7 +1000,7 @@ def _evaluation_estimate(cfg: ExperimentConfig, meta_jsonl: Path) -> float | Non
         len(cfg.env.target_task_ids)
         * evaluation.n_seeds
         * len(cfg.spec.settings)
-        * (evaluation.n_adaptation_rollouts + len(METHODS) * evaluation.n_eval_rollouts)
+        * (evaluation.n_adaptation_rollouts + len(methods.METHODS) * evaluation.n_eval_rollouts)
     )
     return eval_rollouts / meta_rollouts * float(np.median(chunk_seconds))
 

@@ -16,6 +16,7 @@ from mwcnp_jax.envs import env_class
 from mwcnp_jax.envs.base import Environment
 from mwcnp_jax.io import FileFormatError, read_json
 from mwcnp_jax.norml import MetaParams, NormlConfig
+from mwcnp_jax.results.migrate import upgrade_config
 from mwcnp_jax.stage_state import load_finished_checkpoints, stage_chunks
 
 
@@ -69,9 +70,8 @@ def _section_classes(record: dict) -> dict[str, type]:
 
 
 def _section(record: dict, name: str) -> dict:
-    """Section ``name`` of a run's ``config.json`` ``record`` (``eval``, which the first versions
-    did not write, defaults to empty: its defaults)."""
-    return record.get(name, {}) if name == "eval" else record[name]
+    """Section ``name`` of a run's ``config.json`` ``record`` (:func:`~mwcnp_jax.results.migrate.upgrade_config`)."""
+    return upgrade_config(record)[name]
 
 
 def config_sections(record: dict) -> dict:
