@@ -104,7 +104,7 @@ class TaskEvaluation(NamedTuple):
 class Adaptation(NamedTuple):
     """What :meth:`Evaluator.adapt` made for one (task, seed)."""
 
-    policies: dict  # method name -> policy params, in the order of mwcnp_jax.methods.METHODS
+    policies: dict  # method name -> policy params, for every method of mwcnp_jax.methods.METHODS
     real: Transition  # [T] the real rollout the adaptation saw (mask cut to the context)
     imagined: Transition  # [n_kept_imagined, T]
     lengths: dict  # "real" / "imagined" -> [] mean episode length under the meta-policy

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-import operator
 
 import jax
 import jax.numpy as jnp
@@ -12,8 +11,8 @@ import numpy as np
 import pytest
 from flax import struct
 
-from mwcnp_jax import provenance, report
-from mwcnp_jax.adapt import METHODS, EvalConfig, Evaluator, _pad_rollouts
+from mwcnp_jax import methods, provenance
+from mwcnp_jax.adapt import EvalConfig, Evaluator
 from mwcnp_jax.checkpoint import read_checkpoint_meta, save_checkpoint
 from mwcnp_jax.cnp import CNP, CNPConfig, Normalizer
 from mwcnp_jax.config import ExperimentSpec, Setting
@@ -27,6 +26,8 @@ from mwcnp_jax.pipeline import (
     stored_batches_computed,
     task_batches,
 )
+from mwcnp_jax.results.record import results_record
+from mwcnp_jax.results.tables import markdown_table
 
 
 @struct.dataclass
@@ -88,10 +89,6 @@ def setup(variant: str = "norml"):
     return cfg, params, model, evaluator, task
 
 
-def by_method(policies) -> dict:
-    return {m: jax.tree_util.tree_map(operator.itemgetter(i), policies) for i, m in enumerate(METHODS)}
-
-
 def assert_trees_close(a, b, **tol):
     for x, y in zip(jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b), strict=True):
         np.testing.assert_allclose(x, y, **(tol or {"rtol": 1e-5, "atol": 1e-6}))
@@ -113,7 +110,7 @@ def adapted(n_context):
     cfg, params, model, evaluator, task = setup()
     adapt = jax.jit(functools.partial(evaluator.adapt, n_context=n_context))
     rollouts = jax.jit(functools.partial(evaluator.adaptation_rollouts, n_context=n_context))
-    return cfg, params, by_method(adapt(params, model, task, KEY)[0]), rollouts(params, model, task, KEY)
+    return cfg, params, adapt(params, model, task, KEY).policies, rollouts(params, model, task, KEY)
 
 
 @functools.cache
@@ -153,15 +150,16 @@ def test_context_truncation_keeps_only_the_first_transitions():
 def test_padding_the_adaptation_batch_has_no_effect():
     cfg, _, _, (_, one_real, _, _) = adapted(None)
     step = inner_step(cfg)
-    padded = _pad_rollouts(one_real, EVAL.n_adaptation_rollouts)
+    padded = methods.pad_rollouts(one_real, EVAL.n_adaptation_rollouts)
     assert padded.obs.shape[0] == EVAL.n_adaptation_rollouts and not bool(padded.mask[1:].any())
     assert_trees_close(step(padded), step(one_real))
 
 
 def test_dr_has_no_offset_and_does_not_adapt():
     _, params, model, evaluator, task = setup(variant="dr")
-    got = by_method(jax.jit(evaluator.adapt)(params, model, task, jax.random.PRNGKey(7))[0])
-    for method in METHODS:
+    got = jax.jit(evaluator.adapt)(params, model, task, jax.random.PRNGKey(7)).policies
+    assert set(got) == set(methods.names())
+    for method in methods.names():
         assert_trees_close(got[method], params.policy)
 
 
@@ -240,7 +238,7 @@ def test_a_task_draws_the_same_in_any_batch_under_the_default_prng(impl):
         part = evaluate(params, model, keys, 2, jnp.asarray(np.resize(ids[1:], 4)), 1).returns
     whole = {m: np.asarray(r)[:, 1:] for m, r in whole.items()}
     part = {m: np.asarray(r)[:, : len(ids) - 1] for m, r in part.items()}
-    same = all(np.allclose(whole[m], part[m], rtol=1e-6, atol=1e-7) for m in METHODS)
+    same = all(np.allclose(whole[m], part[m], rtol=1e-6, atol=1e-7) for m in methods.names())
     assert same == (impl == "threefry2x32"), {m: (whole[m], part[m]) for m in ("PRE", "MWCNP")}
 
 
@@ -270,7 +268,7 @@ def test_an_evaluation_resumes_from_the_batches_it_stored(tmp_path):
     mark("whole", 0, 1, {"identity": {"run": 2}})  # computed by another run
     (tmp_path / "two_tasks_0-1.ckpt").write_bytes(b"not a checkpoint")
     resumed = evaluate_line(2, store=tmp_path, identity={"run": 1})
-    for method in METHODS:
+    for method in methods.names():
         np.testing.assert_allclose(
             resumed["whole"].returns[method][:, 2], whole["whole"].returns[method][:, 2] + 1000
         )
@@ -294,9 +292,7 @@ def test_an_evaluation_resumes_from_the_batches_it_stored(tmp_path):
 def test_diverged_steps_are_counted_flagged_and_fail_the_run(tmp_path):
     env = DivergingLineEnv()
     evaluations = staged_evaluation(0)
-    record = report.results_record(
-        env, SPEC, evaluations, [], [{"chunk": 0, "diverged_steps": 0, "real_steps": 9}]
-    )
+    record = results_record(env, SPEC, evaluations, [], [{"chunk": 0, "diverged_steps": 0, "real_steps": 9}])
     rows = {(row["setting"], row["method"]): row for row in record["rows"]}
     per_row_steps = len(env.target_task_ids) * EVAL.n_seeds * EVAL.n_eval_rollouts * env.horizon
     assert all(row["real_steps"] == per_row_steps for row in rows.values())  # no step terminates
@@ -304,12 +300,28 @@ def test_diverged_steps_are_counted_flagged_and_fail_the_run(tmp_path):
     physics = record["physics"]
     assert physics["meta_train"] == {"diverged": 0, "steps": 9, "fraction": 0.0}
     assert physics["evaluation"]["diverged"] >= sum(row["diverged_steps"] for row in rows.values())
-    assert "**Physics diverged**" in report.markdown_table(record, SPEC)
+    assert "**Physics diverged**" in markdown_table(record, SPEC)
     with pytest.raises(PhysicsDivergedError, match="real evaluation steps"):
         check_physics(physics, 1e-3, tmp_path)
     check_physics(physics, 1.0, tmp_path)  # within the allowed share: logged, not raised
-    older = report.results_record(env, SPEC, evaluations, [], None)  # logs without the meta-train count
+    older = results_record(env, SPEC, evaluations, [], None)  # logs without the meta-train count
     assert older["physics"]["meta_train"] is None
+
+
+def test_a_method_added_to_the_registry_is_evaluated_and_tabled(monkeypatch):
+    """Adding a method is one registry row: a copy of PRE under another name is evaluated beside
+    the others (PRE's returns exactly: the same policy and evaluation keys) and gets its rows in
+    the results record and its table, in the registry's order."""
+    copy = dataclasses.replace(methods.by_name("PRE"), name="PRE-COPY", style=methods.Style("k", "+", 6))
+    monkeypatch.setattr(methods, "METHODS", (*methods.METHODS, copy))
+    evaluations = evaluate_line(0, keep_rollouts=False)
+    for setting in SETTINGS:
+        returns = evaluations[setting.name].returns
+        np.testing.assert_array_equal(returns["PRE-COPY"], returns["PRE"])
+    record = results_record(DivergingLineEnv(), SPEC, evaluations, [])
+    assert [row["method"] for row in record["rows"]] == [*methods.names()] * len(SETTINGS)
+    table = markdown_table(record, SPEC)
+    assert all(f"| {setting.name} | PRE-COPY |" in table for setting in SETTINGS)
 
 
 def test_environments_without_a_guard_report_no_divergence():

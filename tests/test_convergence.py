@@ -6,7 +6,8 @@ import numpy as np
 
 from experiments.point import SPEC
 from mwcnp_jax.convergence import convergence_lines, convergence_summary, last_rows
-from mwcnp_jax.report import markdown_table
+from mwcnp_jax.results.migrate import upgrade_results
+from mwcnp_jax.results.tables import markdown_table
 
 GROUPS = ("layer_0", "layer_1", "log_std")
 
@@ -56,7 +57,7 @@ def _record(summary):
         for m, v in (("PRE", 10.0), ("OFFSET", 8.0))
     ]
     record = {"env": "point", "metric": "post_update_loss", "target_task_ids": [0, 1, 2], "rows": rows}
-    return record if summary is None else {**record, "convergence": summary}
+    return upgrade_results(record if summary is None else {**record, "convergence": summary})
 
 
 def test_summary_keeps_each_seeds_last_row(tmp_path):

@@ -5,7 +5,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from mwcnp_jax.adapt import METHODS, EvalConfig, Evaluator
+from mwcnp_jax.adapt import EvalConfig, Evaluator
 from mwcnp_jax.cnp import CNP, CNPConfig, Normalizer
 from mwcnp_jax.diagnostics import cosine, meta_diagnostics
 from mwcnp_jax.norml import InnerStep, apply_inner_step
@@ -138,8 +138,8 @@ def test_data_and_offset_are_the_two_parts_of_norml_1(point_env, tiny_norml, tra
     model = cnp.init(jax.random.PRNGKey(0), Normalizer.identity(2, 2))
     evaluator = Evaluator(point_env, tiny_norml, cnp, EvalConfig(n_adaptation_rollouts=3, n_seeds=1))
     task = tree_map(lambda x: x[0], point_env.task_params(jnp.array([500])))
-    policies, *_ = jax.jit(evaluator.adapt)(state.params, model, task, jax.random.PRNGKey(3))
-    pick = lambda method: tree_map(lambda x: x[METHODS.index(method)], policies)
+    policies = jax.jit(evaluator.adapt)(state.params, model, task, jax.random.PRNGKey(3)).policies
+    pick = policies.__getitem__
     theta = state.params.policy
     # NORML-1 = theta - alpha grad + e = DATA + OFFSET - theta, and OFFSET = theta + e
     combined = tree_map(lambda d, o, t: d + o - t, pick("DATA"), pick("OFFSET"), theta)

@@ -8,7 +8,7 @@ import jax
 
 from benchmarks import evaluation_output
 from experiments import point
-from mwcnp_jax.adapt import METHODS
+from mwcnp_jax.methods import METHODS
 
 
 def test_batch_output_is_sized_from_the_evaluators_shapes(tmp_path):

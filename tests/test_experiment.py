@@ -193,7 +193,7 @@ def test_table_of_a_run_recorded_before_a_pair_existed_is_rewritten(finished_run
 
 def test_table_of_a_read_only_run_folder_is_refused_in_one_line(finished_run, tmp_path, capsys, monkeypatch):
     from experiments.report import main as report_main
-    from mwcnp_jax import report
+    from mwcnp_jax.results import figures
 
     copy = tmp_path / "read_only"
     copy.mkdir()
@@ -205,7 +205,7 @@ def test_table_of_a_read_only_run_folder_is_refused_in_one_line(finished_run, tm
         def denied(env, spec, evaluations, record, folder):
             raise PermissionError(errno.EACCES, "Permission denied", str(folder))
 
-        monkeypatch.setattr(report, "write_figures", denied)
+        monkeypatch.setattr(figures, "write_figures", denied)
     try:
         with pytest.raises(SystemExit) as exit_:
             report_main([str(copy), "--table"])
@@ -282,8 +282,8 @@ def test_figures_are_redrawn_against_the_tasks_the_run_drew(tmp_path, monkeypatc
     (``rbg`` here, not the process's ``threefry``): the redraw rebuilds the tasks under it."""
     from experiments.cli import default_prng
     from experiments.report import experiment_spec, read_finished, redraw
-    from mwcnp_jax import report
     from mwcnp_jax.envs import make
+    from mwcnp_jax.results import figures
 
     env = make("walker", num_target_tasks=3)
     ids = list(env.target_task_ids)
@@ -298,16 +298,16 @@ def test_figures_are_redrawn_against_the_tasks_the_run_drew(tmp_path, monkeypatc
     drawn_against = []
 
     def spy(env, spec, evaluations, record, folder):
-        drawn_against.append(report.task_parameters(env, record)[0])
+        drawn_against.append(figures.task_parameters(env, record)[0])
         return []
 
-    monkeypatch.setattr(report, "write_figures", spy)
+    monkeypatch.setattr(figures, "write_figures", spy)
     saved_env, prng_impl, saved_record = read_finished(run)
     assert prng_impl == "rbg" and saved_env == env
     redraw(run, saved_env, experiment_spec(saved_env.name), prng_impl, saved_record)
     with default_prng("rbg"):
-        run_tasks = report.task_parameters(env, record)[0]
-    assert not np.allclose(run_tasks, report.task_parameters(env, record)[0])  # the PRNG matters
+        run_tasks = figures.task_parameters(env, record)[0]
+    assert not np.allclose(run_tasks, figures.task_parameters(env, record)[0])  # the PRNG matters
     np.testing.assert_array_equal(drawn_against[0], run_tasks)
 
 

@@ -1,4 +1,5 @@
-"""Paired differences in the results record, and the two-run comparison's command line."""
+"""Paired differences in the results record, records of earlier versions, the method registry's
+pairs, and the two-run comparison's command line."""
 
 import json
 import re
@@ -13,9 +14,13 @@ from subprocess_env import subprocess_env
 
 from experiments.compare import compare
 from experiments.point import SPEC as POINT_SPEC
+from mwcnp_jax import methods
 from mwcnp_jax.checkpoint import read_checkpoint_tree, save_checkpoint
 from mwcnp_jax.pipeline import LOGGING_ONLY_FIELDS
-from mwcnp_jax.report import paired_difference, paired_lines, paired_rows
+from mwcnp_jax.results.migrate import upgrade_results
+from mwcnp_jax.results.record import paired_rows
+from mwcnp_jax.results.stats import paired_difference
+from mwcnp_jax.results.tables import markdown_table, paired_lines
 
 ROOT = Path(__file__).parents[1]
 
@@ -40,7 +45,7 @@ def test_paired_rows_pair_mwcnp_with_norml_and_oracle_per_setting():
         for s in ("5-tuples", "50-tuples")
         for m, v in (("MWCNP", 3.0), ("NORML-1", 1.0), ("ORACLE", 4.0))
     ]
-    paired = paired_rows({"metric": "post_update_return", "rows": rows})
+    paired = paired_rows(upgrade_results({"metric": "post_update_return", "rows": rows}))
     assert [(p["setting"], p["a"], p["b"]) for p in paired] == [
         ("5-tuples", "MWCNP", "NORML-1"),
         ("5-tuples", "MWCNP", "ORACLE"),
@@ -55,7 +60,7 @@ def test_paired_rows_add_how_much_of_the_adaptation_comes_from_data():
     """DATA - PRE and ORACLE - OFFSET follow the methods' pairs, and read as their own line."""
     values = {"MWCNP": 3.0, "NORML-1": 1.0, "ORACLE": 4.0, "PRE": 0.0, "OFFSET": 2.5, "DATA": 0.5}
     rows = [{"setting": "1-rollout", "method": m, "per_task": [v, v + 1.0]} for m, v in values.items()]
-    paired = paired_rows({"metric": "post_update_return", "rows": rows})
+    paired = paired_rows(upgrade_results({"metric": "post_update_return", "rows": rows}))
     assert [(p["a"], p["b"], p["mean"]) for p in paired] == [
         ("MWCNP", "NORML-1", 2.0),
         ("MWCNP", "ORACLE", -1.0),
@@ -79,10 +84,34 @@ def test_paired_rows_give_the_interval_over_training_seeds():
         {"setting": "5-tuples", "method": m, "per_task": [1.0, 2.0], "per_train_seed_mean": v}
         for m, v in seeds.items()
     ]
-    paired = paired_rows({"metric": "post_update_return", "rows": rows})[0]
+    paired = paired_rows(upgrade_results({"metric": "post_update_return", "rows": rows}))[0]
     d = np.array([2.0, 4.0, 1.0])
     half = 4.302652729911275 * d.std(ddof=1) / np.sqrt(3)
     np.testing.assert_allclose(paired["train_seed_ci95"], [d.mean() - half, d.mean() + half])
+
+
+def test_the_registry_orders_each_kind_of_pair_by_its_baseline():
+    assert methods.pairs("paired") == (("MWCNP", "NORML-1"), ("MWCNP", "ORACLE"))
+    assert methods.pairs("from_data") == (("DATA", "PRE"), ("ORACLE", "OFFSET"))
+    assert methods.drawn({"ORACLE", "PRE", "MWCNP"}) == ["PRE", "MWCNP", "ORACLE"]
+    with pytest.raises(ValueError, match="exactly one of batch and policy"):
+        methods.Method("NONE", methods.Style("k", "o", 0))
+
+
+@pytest.mark.parametrize("path", sorted(ROOT.glob("results/**/results.json")), ids=lambda p: p.parent.name)
+def test_every_committed_record_reads_in_the_current_shape(path):
+    """A record of any earlier version, upgraded, has every key the readers use: its table is
+    written from it, and what the record holds is left as it is."""
+    from experiments.report import experiment_spec
+
+    record = json.loads(path.read_text())
+    upgraded = upgrade_results(record)
+    assert {"paired", "physics", "convergence", "episode_length_per_task"} <= upgraded.keys()
+    assert all("per_train_seed_mean" in row and "diverged_steps" in row for row in upgraded["rows"])
+    assert upgrade_results(upgraded) == upgraded
+    assert all(upgraded[k] == v for k, v in record.items() if k != "rows")  # nothing written is changed
+    assert all(u.items() >= r.items() for r, u in zip(record["rows"], upgraded["rows"], strict=True))
+    assert markdown_table(upgraded, experiment_spec(record["env"])).startswith(f"# {record['env']}: ")
 
 
 def _write_run(folder: Path, mwcnp: list[float], task_ids=(0, 1, 2)) -> Path:
