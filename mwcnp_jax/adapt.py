@@ -201,15 +201,15 @@ class Evaluator:
             meta_params, cnp_model, task_params, key, n_context
         )
         data = AdaptationData(real, one_real, imagined)
-        stepping = [m for m in methods.METHODS if m.batch is not None]
-        batches = stack_trees([m.batch(data) for m in stepping])
+        stepping = {m.name: m.batch for m in methods.METHODS if m.batch is not None}
+        batches = stack_trees([batch(data) for batch in stepping.values()])
         parts = jax.vmap(lambda b: inner_step(nets, norml_cfg, meta_params, b, env.horizon))(batches)
         steps = {
-            m.name: jax.tree_util.tree_map(operator.itemgetter(i), parts) for i, m in enumerate(stepping)
+            name: jax.tree_util.tree_map(operator.itemgetter(i), parts) for i, name in enumerate(stepping)
         }
         theta = meta_params.policy
         policies = {
-            m.name: apply_inner_step(theta, steps[m.name]) if m.policy is None else m.policy(theta, steps)
+            m.name: m.policy(theta, steps) if m.policy is not None else apply_inner_step(theta, steps[m.name])
             for m in methods.METHODS
         }
         keep = jax.tree_util.tree_map(lambda x: x[: self.eval_cfg.n_kept_imagined], imagined)

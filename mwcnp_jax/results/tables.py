@@ -37,8 +37,10 @@ def paired_lines(paired: list[dict]) -> list[str]:
     a blank one."""
     lines = []
     for setting in dict.fromkeys(p["setting"] for p in paired):
-        for kind, head in (("paired", "Paired over the target tasks"), ("from_data", DATA_HEAD)):
-            pairs = methods.pairs(kind)
+        for pairs, head in (
+            (methods.pairs("paired"), "Paired over the target tasks"),
+            (methods.pairs("from_data"), DATA_HEAD),
+        ):
             texts = [
                 format_paired(f"{p['a']} - {p['b']}", p)
                 for p in paired
