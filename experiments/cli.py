@@ -27,8 +27,9 @@ import tyro
 from mwcnp_jax import compilation_cache
 from mwcnp_jax.config import ExperimentConfig
 from mwcnp_jax.errors import MwcnpError
+from mwcnp_jax.experiment.run import run_experiment
+from mwcnp_jax.experiment.status import RunStatus
 from mwcnp_jax.norml import with_reference_algorithm
-from mwcnp_jax.pipeline import EvaluationShareStored, run_experiment
 from mwcnp_jax.sharding import backend_failure, check_precision
 
 EXPERIMENTS = ("point", "cartpole", "walker")
@@ -192,17 +193,13 @@ def boundary():
     Refused before the block runs: JAX in 64-bit mode (``JAX_ENABLE_X64``). Turned into one line:
     every :class:`~mwcnp_jax.errors.MwcnpError` and ``ValueError`` (its message), an ``OSError``
     (its reason and file), Ctrl-C (exit 130), and any other exception raised while no JAX backend
-    can start (the backend's failure: jax reports some as a bare ``AssertionError``). An
-    :class:`~mwcnp_jax.pipeline.EvaluationShareStored` ends the block with a ``stopped:`` line
-    and exit 0. ``SystemExit`` passes through; any other exception is re-raised as it is."""
+    can start (the backend's failure: jax reports some as a bare ``AssertionError``).
+    ``SystemExit`` passes through; any other exception is re-raised as it is."""
     try:
         check_precision()
         yield
     except SystemExit:
         raise
-    except EvaluationShareStored as stopped:  # done as asked: the other shares finish the run
-        close_progress_bars()
-        print(f"stopped: {stopped}", file=sys.stderr, flush=True)
     except KeyboardInterrupt:
         fail("interrupted; run the same command again to resume", status=130)
     except (MwcnpError, ValueError) as err:
@@ -214,6 +211,13 @@ def boundary():
         if failure is None:
             raise
         fail(str(failure))
+
+
+def stopped(message: str) -> None:
+    """Print ``stopped: message`` as the last line on stderr: a run that ended unfinished as asked
+    (exit 0)."""
+    close_progress_bars()
+    print(f"stopped: {message}", file=sys.stderr, flush=True)
 
 
 def one_line(message: str) -> str:
@@ -228,7 +232,7 @@ def entry_point(main: Callable[..., object]) -> Callable[..., object]:
     def guarded(*args, **kwargs):
         with boundary():
             return main(*args, **kwargs)
-        return None  # the boundary ended a stopped run without an exit
+        return None  # not reached: the boundary ends every failure with an exit
 
     return guarded
 
@@ -254,8 +258,11 @@ def experiment_main(
         command = " ".join([prog, shlex.join(argv)]).strip()
 
         def run_and_report() -> None:
-            run_experiment(cfg, command)
-            report_run(cfg.out)
+            result = run_experiment(cfg, command)
+            if result.status is RunStatus.SHARE_STORED:  # done as asked: the other shares finish the run
+                stopped(result.message)
+            else:
+                report_run(cfg.out)
 
         run_main(cfg, run_and_report)
 

@@ -1,17 +1,17 @@
-"""The typed configuration of one experiment run, read by :func:`mwcnp_jax.pipeline.run_experiment`.
+"""The typed configuration of one experiment run, read by
+:func:`mwcnp_jax.experiment.run.run_experiment`.
 
 An :class:`ExperimentConfig` holds everything a run needs: where it writes, its seeds, the
 environment, the NoRML, CNP and evaluation configs, and the :class:`ExperimentSpec` (the metric,
 the test settings, the paper's numbers and the figures) that the experiment fixes::
 
     cfg = ExperimentConfig(env=PointEnv(), spec=spec, out=Path("runs/point"))
-    record = run_experiment(cfg)
+    result = run_experiment(cfg)             # result.record: the results record
 """
 
 from __future__ import annotations
 
 import dataclasses
-import enum
 import typing
 from pathlib import Path
 from typing import Annotated, ClassVar, Generic, Literal, TypeVar
@@ -22,17 +22,9 @@ from mwcnp_jax.adapt import EvalConfig
 from mwcnp_jax.cnp import CNPConfig
 from mwcnp_jax.envs.base import Environment
 from mwcnp_jax.errors import ConfigError
+from mwcnp_jax.experiment.stages import Stage  # noqa: F401  (the stage table, importable from here)
 from mwcnp_jax.norml import NormlConfig
 from mwcnp_jax.ranges import check_ranges
-
-
-class Stage(enum.IntEnum):
-    """The stages of a run; stage ``s`` of seed ``n`` draws its keys from
-    ``fold_in(PRNGKey(n), s)``, so each stage's randomness is independent of the others."""
-
-    META_TRAIN = 0
-    CNP_TRAIN = 1
-    EVALUATE = 2
 
 
 @dataclasses.dataclass(frozen=True)

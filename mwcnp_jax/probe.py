@@ -27,11 +27,11 @@ import jax.numpy as jnp
 import numpy as np
 
 from mwcnp_jax.envs.base import Environment, PyTree
+from mwcnp_jax.experiment.state import initial_states
 from mwcnp_jax.norml import NormlConfig, make_networks
 from mwcnp_jax.report import lower_is_better, metric_values, paired_difference
 from mwcnp_jax.rollout import episode_return, real_rollout
 from mwcnp_jax.runs import Run, run_seeds
-from mwcnp_jax.stage_state import initial_states
 
 DEFAULT_SCALES = (1.0, 1.5, 2.0, 3.0)
 OFFSET_POLICY = "theta + e"
@@ -39,7 +39,7 @@ OFFSET_POLICY = "theta + e"
 
 def initial_policies(env: Environment, norml_cfg: NormlConfig, cnp_cfg, seeds: tuple[int, ...]) -> dict:
     """The meta-policy parameters ``theta_0`` that meta-training of ``seeds`` started from (leaves
-    ``[seeds, ...]``): :func:`mwcnp_jax.pipeline.initial_states`, the states meta-training starts
+    ``[seeds, ...]``): :func:`mwcnp_jax.experiment.state.initial_states`, the states meta-training starts
     from. Call it under the run's PRNG implementation (``experiments.cli.default_prng``)."""
     meta_state, _ = initial_states(env, norml_cfg, cnp_cfg, seeds)
     return meta_state.params.policy

@@ -79,6 +79,13 @@ def git_commit(root: Path = SOURCE_ROOT) -> dict | None:
     return {"commit": commit, "dirty": dirty}
 
 
+def computed_by() -> dict:
+    """Where a piece of a run (a training chunk, an evaluation batch) is computed now:
+    ``{"git": git_commit(), "device": the device kind}``; a resumed run's pieces may come from
+    several sources or machines."""
+    return {"git": git_commit(), "device": devices()["device_kind"]}
+
+
 def distinct(items: Iterable[dict]) -> list[dict]:
     """The distinct ``items`` in the order they first appear."""
     seen: list[dict] = []

@@ -14,10 +14,11 @@ from typing import Any, NamedTuple
 from mwcnp_jax.cnp import CNP, CNPConfig, CNPModel, Normalizer
 from mwcnp_jax.envs import env_class
 from mwcnp_jax.envs.base import Environment
+from mwcnp_jax.experiment.stages import stage_chunks
+from mwcnp_jax.experiment.state import load_finished_checkpoints
 from mwcnp_jax.io import FileFormatError, read_json
 from mwcnp_jax.norml import MetaParams, NormlConfig
 from mwcnp_jax.results.migrate import upgrade_config
-from mwcnp_jax.stage_state import load_finished_checkpoints, stage_chunks
 
 
 class Run(NamedTuple):

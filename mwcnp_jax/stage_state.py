@@ -1,118 +1,28 @@
-"""The states a run's training stages start from, and the finished checkpoints they leave.
+"""Moved to :mod:`mwcnp_jax.experiment.state` (and ``stage_chunks`` to
+:mod:`mwcnp_jax.experiment.stages`); these names stay importable from here."""
 
-Below both the orchestration (:mod:`mwcnp_jax.pipeline`) and the loading of finished runs
-(:mod:`mwcnp_jax.runs`): seeds' root keys per stage, the initial meta-train and CNP states, the
-chunk count of each stage and the checks a finished checkpoint must pass.
-"""
+from mwcnp_jax.experiment.stages import stage_chunks
+from mwcnp_jax.experiment.state import (
+    checkpoint_meta,
+    finished_checkpoint,
+    fold_all,
+    initial_cnp_state,
+    initial_meta_state,
+    initial_states,
+    load_finished_checkpoints,
+    seed_keys,
+    seed_map,
+)
 
-from __future__ import annotations
-
-from pathlib import Path
-
-import jax
-import jax.numpy as jnp
-
-from mwcnp_jax.checkpoint import load_checkpoint, read_checkpoint_meta
-from mwcnp_jax.cnp import CNP, CNPConfig, CNPTrainer, Normalizer
-from mwcnp_jax.config import ExperimentConfig, Stage
-from mwcnp_jax.envs.base import Environment
-from mwcnp_jax.io import FileFormatError
-from mwcnp_jax.norml import MetaTrainer, NormlConfig
-from mwcnp_jax.rollout import stack_trees
-from mwcnp_jax.run_folder import RunFolderError
-from mwcnp_jax.schemas import CHECKPOINT_META, check
-
-
-def checkpoint_meta(path: Path, n_chunks: int) -> dict:
-    """The checked metadata of a stage's checkpoint of ``n_chunks`` chunks (file checked whole)."""
-    meta = check(read_checkpoint_meta(path), CHECKPOINT_META, f"checkpoint {path} metadata")
-    if meta["chunks_done"] > n_chunks:
-        raise FileFormatError(
-            f"checkpoint {path} metadata: $.chunks_done={meta['chunks_done']} "
-            f"exceeds this config's {n_chunks} chunks"
-        )
-    return meta
-
-
-def stage_chunks(cfg: ExperimentConfig) -> dict[str, int]:
-    """Chunks of each training stage: ``{checkpoint file name: n_chunks}``."""
-    return {
-        "meta.ckpt": cfg.norml.n_iterations // cfg.meta_chunk_iterations,
-        "cnp.ckpt": cfg.cnp.n_steps // cfg.cnp.steps_per_chunk,
-    }
-
-
-def seed_map(fn, n_seeds: int):
-    """``jax.vmap(fn)`` over a leading seed axis of every argument; for one seed, index and
-    re-stack instead, so a single-seed run computes exactly what the unbatched functions compute."""
-    if n_seeds > 1:
-        return jax.vmap(fn)
-
-    def single(*args):
-        first = lambda x: jax.tree_util.tree_map(lambda leaf: leaf[0], x)
-        out = fn(*map(first, args))
-        return jax.tree_util.tree_map(lambda leaf: leaf[None], out)
-
-    return single
-
-
-def seed_keys(seeds: tuple[int, ...], stage: Stage) -> jax.Array:
-    """``[seeds]`` root keys of one stage: ``fold_in(PRNGKey(seed), stage)``."""
-    return jnp.stack([jax.random.fold_in(jax.random.PRNGKey(s), stage) for s in seeds])
-
-
-def fold_all(keys: jax.Array, data: int) -> jax.Array:
-    return jax.vmap(lambda k: jax.random.fold_in(k, data))(keys)
-
-
-def initial_meta_state(trainer: MetaTrainer, seeds: tuple[int, ...]):
-    """The meta-train states of ``seeds`` before training (leaves ``[seeds, ...]``)."""
-    return seed_map(trainer.init, len(seeds))(fold_all(seed_keys(seeds, Stage.META_TRAIN), 0))
-
-
-def initial_cnp_state(trainer: CNPTrainer, seeds: tuple[int, ...], normalizers: Normalizer):
-    """``normalizers`` with a leading ``[seeds]`` axis."""
-    return seed_map(trainer.init, len(seeds))(fold_all(seed_keys(seeds, Stage.CNP_TRAIN), 0), normalizers)
-
-
-def finished_checkpoint(path: Path, template, n_chunks: int, stage: str):
-    """The state of a finished stage's checkpoint, restored into ``template`` -> ``(state, meta)``."""
-    meta = checkpoint_meta(path, n_chunks)
-    state, _ = load_checkpoint(path, template)
-    if meta["chunks_done"] != n_chunks:
-        raise RunFolderError(
-            f"{stage} in {path.parent.parent} is not finished "
-            f"({meta.get('chunks_done')} of {n_chunks} chunks)"
-        )
-    return state, meta
-
-
-def initial_states(env: Environment, norml_cfg: NormlConfig, cnp_cfg: CNPConfig, seeds: tuple[int, ...]):
-    """The meta-training and CNP training states of ``seeds`` before training (leaves
-    ``[seeds, ...]``; the CNP's normalizer the identity): a run's checkpoints restore into them,
-    and ``jax.eval_shape`` of this gives their shapes without computing them."""
-    meta_state = initial_meta_state(MetaTrainer(env, norml_cfg), seeds)
-    identity = Normalizer.identity(env.obs_dim, env.act_dim)
-    cnp_trainer = CNPTrainer(CNP(env.obs_dim, env.act_dim, cnp_cfg))
-    cnp_state = initial_cnp_state(cnp_trainer, seeds, stack_trees([identity] * len(seeds)))
-    return meta_state, cnp_state
-
-
-def load_finished_checkpoints(
-    src: Path,
-    env: Environment,
-    norml_cfg: NormlConfig,
-    cnp_cfg: CNPConfig,
-    seeds: tuple[int, ...],
-    n_chunks: dict[str, int],
-):
-    """The finished checkpoints of run folder ``src`` (``n_chunks``: as :func:`stage_chunks`)
-    -> ``(meta params [seeds], CNP models [seeds], meta-training history, CNP history)``."""
-    meta_template, cnp_template = initial_states(env, norml_cfg, cnp_cfg, seeds)
-    meta_state, meta_meta = finished_checkpoint(
-        src / "checkpoints" / "meta.ckpt", meta_template, n_chunks["meta.ckpt"], "meta-training"
-    )
-    cnp_state, cnp_meta = finished_checkpoint(
-        src / "checkpoints" / "cnp.ckpt", cnp_template, n_chunks["cnp.ckpt"], "CNP training"
-    )
-    return meta_state.params, cnp_state.model, meta_meta["history"], cnp_meta["history"]
+__all__ = [
+    "checkpoint_meta",
+    "finished_checkpoint",
+    "fold_all",
+    "initial_cnp_state",
+    "initial_meta_state",
+    "initial_states",
+    "load_finished_checkpoints",
+    "seed_keys",
+    "seed_map",
+    "stage_chunks",
+]

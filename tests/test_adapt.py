@@ -17,13 +17,13 @@ from mwcnp_jax.checkpoint import read_checkpoint_meta, save_checkpoint
 from mwcnp_jax.cnp import CNP, CNPConfig, Normalizer
 from mwcnp_jax.config import ExperimentSpec, Setting
 from mwcnp_jax.envs.base import Environment, StepResult
+from mwcnp_jax.experiment.store import EvaluationStore
 from mwcnp_jax.norml import MetaTrainer, NormlConfig, init_meta_params, inner_update, make_networks
 from mwcnp_jax.pipeline import (
     PhysicsDivergedError,
     check_physics,
     evaluate_stage,
     models_digest,
-    stored_batches_computed,
     task_batches,
 )
 from mwcnp_jax.results.record import results_record
@@ -251,11 +251,11 @@ def test_an_evaluation_resumes_from_the_batches_it_stored(tmp_path):
     names = sorted(path.name for path in tmp_path.iterdir())
     assert names == [f"{s}_tasks_{t}.ckpt" for s in ("two", "whole") for t in ("0-1", "2-2")]
     models = models_digest(*line_models()[1:])
-    computed = stored_batches_computed(tmp_path, {"run": 1}, models)
+    computed = EvaluationStore(tmp_path, {"run": 1}).computed(models)
     here = {"git": provenance.git_commit(), "device": jax.devices()[0].device_kind}
     assert len(computed) == 4 and all(c.pop("seconds") > 0 and c == here for c in computed)
-    assert stored_batches_computed(tmp_path, {"run": 2}, models) == []
-    assert stored_batches_computed(tmp_path, {"run": 1}, "other models") == []
+    assert EvaluationStore(tmp_path, {"run": 2}).computed(models) == []
+    assert EvaluationStore(tmp_path, {"run": 1}).computed("other models") == []
 
     def mark(name, first, last, meta_change=None):  # a batch whose returns tell it was loaded
         part = jax.tree_util.tree_map(lambda x: x[:, first : last + 1], whole[name])
@@ -276,7 +276,7 @@ def test_an_evaluation_resumes_from_the_batches_it_stored(tmp_path):
             resumed["whole"].returns[method][:, :2], whole["whole"].returns[method][:, :2]
         )
     assert_trees_close(resumed["two"], whole["two"])  # the unreadable batch is computed again
-    computed = stored_batches_computed(tmp_path, {"run": 1}, models)
+    computed = EvaluationStore(tmp_path, {"run": 1}).computed(models)
     assert len(computed) == 4 and computed.count(elsewhere) == 1
 
     summary = evaluate_line(2, keep_rollouts=False)

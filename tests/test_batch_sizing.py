@@ -16,10 +16,12 @@ from test_adapt import (
     staged_evaluation,
 )
 
-from mwcnp_jax import memory, pipeline
-from mwcnp_jax.config import Stage
-from mwcnp_jax.pipeline import batch_evaluator, batch_size_candidates, smaller_batch_size
-from mwcnp_jax.stage_state import seed_keys
+from mwcnp_jax import memory
+from mwcnp_jax.experiment import evaluate as evaluation
+from mwcnp_jax.experiment.batch_sizing import batch_size_candidates, fitting_batch_size, smaller_batch_size
+from mwcnp_jax.experiment.evaluate import batch_evaluator
+from mwcnp_jax.experiment.stages import Stage
+from mwcnp_jax.experiment.state import seed_keys
 
 
 def test_batch_size_candidates_split_the_tasks_evenly_from_the_largest():
@@ -51,7 +53,7 @@ def test_a_fake_budget_shrinks_the_batches_and_keeps_the_results(tmp_path, monke
     assert names == [f"{s}_tasks_{t}.ckpt" for s in ("two", "whole") for t in ("0-1", "2-2")]
     assert_trees_close(sized, staged_evaluation(0))
     monkeypatch.setenv(memory.FREE_BYTES_ENV, str(10**12))
-    assert pipeline.fitting_batch_size(*sizing_args(), 3, 0) == 0  # all in one call, as asked
+    assert fitting_batch_size(*sizing_args(), 3, 0) == 0  # all in one call, as asked
 
 
 def sizing_args():
@@ -83,7 +85,7 @@ def test_out_of_memory_goes_on_with_smaller_batches(tmp_path, monkeypatch):
         )
         return made[-1]
 
-    monkeypatch.setattr(pipeline, "batch_evaluator", failing_evaluator)
+    monkeypatch.setattr(evaluation, "batch_evaluator", failing_evaluator)
     monkeypatch.setenv(memory.FREE_BYTES_ENV, str(10**12))
     result = evaluate_line(0, store=tmp_path, identity={"run": 1})
     assert made[0].sizes[0] == 3 and set(made[0].sizes[1:]) == {1}
@@ -95,7 +97,7 @@ def test_another_runtime_error_is_not_taken_for_lack_of_memory(monkeypatch):
     def failing_evaluator(*args, **kwargs):
         return RunsOutOfMemoryAbove(batch_evaluator(*args, **kwargs), 1, "INTERNAL: something else")
 
-    monkeypatch.setattr(pipeline, "batch_evaluator", failing_evaluator)
+    monkeypatch.setattr(evaluation, "batch_evaluator", failing_evaluator)
     monkeypatch.setenv(memory.FREE_BYTES_ENV, str(10**12))
     with pytest.raises(jax.errors.JaxRuntimeError, match="INTERNAL"):
         evaluate_line(0)

@@ -23,7 +23,6 @@ from mwcnp_jax.envs import UnknownEnvironmentError
 from mwcnp_jax.io import FileFormatError
 from mwcnp_jax.memory import MemoryBudgetError
 from mwcnp_jax.pipeline import (
-    EvaluationShareStored,
     NumericalFaultError,
     PhysicsDivergedError,
     config_record,
@@ -52,7 +51,6 @@ def test_every_library_error_derives_from_one_base():
         DatasetError,
         FileFormatError,
         MemoryBudgetError,
-        EvaluationShareStored,
         NumericalFaultError,
         PhysicsDivergedError,
         errors.ConfigError,

@@ -642,14 +642,14 @@ def test_a_finished_run_is_reopened_with_its_own_config(finished_run):
     """The tools that evaluate a finished run (render, walker_imagination) start from its
     config.json, not from a preset it may not have used."""
     from experiments.cli import run_config
-    from mwcnp_jax.pipeline import _training_fields, config_record
+    from mwcnp_jax.experiment.record import config_record, training_fields
 
     recorded = json.loads((finished_run / "config.json").read_text())
     cfg = run_config(point.PRESETS, finished_run, ["--eval.n-seeds", "1"], prog="test")
     assert cfg.eval.n_seeds == 1
-    assert _training_fields(config_record(cfg)) == _training_fields(recorded)
+    assert training_fields(config_record(cfg)) == training_fields(recorded)
     preset = run_config(point.PRESETS, finished_run, ["--preset", "paper"], prog="test")
-    assert _training_fields(config_record(preset)) != _training_fields(recorded)  # TINY differs from paper
+    assert training_fields(config_record(preset)) != training_fields(recorded)  # TINY differs from paper
 
 
 def test_cnp_precision_trains_both_dtypes_beside_a_finished_run(finished_run, tmp_path):
