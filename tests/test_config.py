@@ -37,6 +37,8 @@ def test_config_is_validated_when_made(change, message):
         dataclasses.replace(point.PAPER, **change)
 
 
-def test_stages_draw_distinct_keys():
+def test_stages_draw_distinct_keys_and_keep_distinct_files():
     assert sorted(Stage) == [Stage.META_TRAIN, Stage.CNP_TRAIN, Stage.EVALUATE]
     assert len(set(map(int, Stage))) == len(Stage)
+    for names in ([s.label for s in Stage], [s.checkpoint for s in Stage], [s.log for s in Stage]):
+        assert len(set(names)) == len(Stage)

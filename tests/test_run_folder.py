@@ -14,7 +14,7 @@ from tqdm import tqdm
 
 from experiments import point
 from experiments.cli import run_main
-from mwcnp_jax.pipeline import NumericalFaultError, _run_chunks
+from mwcnp_jax.experiment.chunks import NumericalFaultError, run_chunks
 from mwcnp_jax.run_folder import (
     LOCK,
     MARKER,
@@ -199,17 +199,14 @@ def _failing_stage(tmp_path, fault: BaseException):
             raise fault
         return state, {"x": 0}, [{"loss": 1.0}]
 
-    _run_chunks(
-        "meta-train",
-        tmp_path / "c.ckpt",
-        tmp_path / "c.jsonl",
-        0,
-        [],
-        range(0, 3),
-        10,
-        "it",
+    run_chunks(
         run_chunk,
-        lambda row: {"loss": row["loss"]},
+        0,
+        range(0, 3),
+        label="meta-train",
+        unit="it",
+        units_per_chunk=10,
+        postfix=lambda row: {"loss": row["loss"]},
     )
 
 
