@@ -173,17 +173,22 @@ def template(n: int):
 
 def test_the_store_gives_back_what_was_put_under_the_same_key(tmp_path):
     store = EvaluationStore(tmp_path / "evaluation", {"run": 1})
-    key = store.key("all", np.arange(0, 3), 3, "models-a")
+    key = store.key("all", np.arange(0, 3), np.arange(0, 3), 3, "models-a")
     assert store.get(key, template(3)) is None
     store.put(key, part([0, 1, 2], 0.5), {"git": None, "device": "cpu", "seconds": 1.5})
     assert store.path(key).name == "all_tasks_0-2.ckpt"
     np.testing.assert_array_equal(
         store.get(key, template(3))["returns"]["mw"], part([0, 1, 2], 0.5)["returns"]["mw"]
     )
-    assert store.get(store.key("all", np.arange(0, 3), 4, "models-a"), template(3)) is None  # another size
+    assert (
+        store.get(store.key("all", np.arange(0, 3), np.arange(0, 3), 4, "models-a"), template(3)) is None
+    )  # another size
     assert (
         EvaluationStore(store.folder, {"run": 2}).get(
-            EvaluationStore(store.folder, {"run": 2}).key("all", np.arange(0, 3), 3, "models-a"), template(3)
+            EvaluationStore(store.folder, {"run": 2}).key(
+                "all", np.arange(0, 3), np.arange(0, 3), 3, "models-a"
+            ),
+            template(3),
         )
         is None
     )
@@ -196,7 +201,7 @@ def test_the_store_gives_back_what_was_put_under_the_same_key(tmp_path):
 
 def test_a_damaged_batch_is_computed_again(tmp_path):
     store = EvaluationStore(tmp_path, {"run": 1})
-    key = store.key("all", np.arange(2), 2, "m")
+    key = store.key("all", np.arange(2), np.arange(2), 2, "m")
     store.path(key).write_bytes(b"not a checkpoint")
     assert store.get(key, template(2)) is None and store.computed("m") == []
 
@@ -206,7 +211,7 @@ def test_stored_returns_join_in_task_order(tmp_path):
     atomic_write_json(tmp_path / "config.json", record)
     store = EvaluationStore(tmp_path / "evaluation", identity_of_record(json.loads(json.dumps(record))))
     for ids in ([3, 4], [0, 1, 2]):
-        store.put(store.key("all", np.asarray(ids), 3, "m"), part(ids, 0.0), {})
+        store.put(store.key("all", np.asarray(ids), np.asarray(ids), 3, "m"), part(ids, 0.0), {})
     stored = stored_evaluation(tmp_path)
     assert stored["all"]["task_ids"] == [0, 1, 2, 3, 4]
     np.testing.assert_array_equal(stored["all"]["returns"]["mw"][0, :, 0], [0, 1, 2, 3, 4])
@@ -222,7 +227,7 @@ def stub_evaluator(meta_params, cnp_model, keys, n_context, task_ids, first_task
 
 
 def evaluate_stub(store, share):
-    env = SimpleNamespace(target_task_ids=tuple(range(5)), horizon=7)
+    env = SimpleNamespace(target_task_ids=tuple(range(10, 15)), horizon=7)  # ids unlike their indices
     settings = (Setting("whole"), Setting("two", 2))
     models = ({"w": np.ones(2, np.float32)}, {"c": np.zeros(1, np.float32)}, None)
     return evaluation._evaluate_in_batches(env, stub_evaluator, 2, models, settings, None, store, share)
@@ -231,14 +236,21 @@ def evaluate_stub(store, share):
 def test_an_evaluation_share_stops_with_a_status_and_the_shares_finish_together(tmp_path):
     whole = evaluate_stub(None, (0, 1))
     assert whole.status is RunStatus.FINISHED and whole.message == ""
-    np.testing.assert_array_equal(whole.evaluations["two"]["returns"]["mw"][0, :, 0], [2, 12, 22, 32, 42])
+    np.testing.assert_array_equal(
+        whole.evaluations["two"]["returns"]["mw"][0, :, 0], [102, 112, 122, 132, 142]
+    )
     store = EvaluationStore(tmp_path, {"run": 1})
     first = evaluate_stub(store, (0, 2))
     assert first.status is RunStatus.SHARE_STORED and first.evaluations == {}
     assert first.message.startswith(
         f"share 0 of 2 of the evaluation is stored in {tmp_path}; 3 of the 6 batches"
     )
-    assert len(list(tmp_path.glob("*.ckpt"))) == 3
+    # the plan: (whole, two) x tasks (0-1, 2-3, 4-4), by index; share 0 took every other one
+    assert sorted(p.name for p in tmp_path.glob("*.ckpt")) == [
+        "two_tasks_2-3.ckpt",
+        "whole_tasks_0-1.ckpt",
+        "whole_tasks_4-4.ckpt",
+    ]
     second = evaluate_stub(store, (1, 2))  # loads the first share's batches, computes its own
     assert second.status is RunStatus.FINISHED
     for setting in ("whole", "two"):

@@ -175,7 +175,7 @@ def _evaluate_in_batches(
         for batch in batches:
             key, stored = None, None
             if store is not None:
-                key = store.key(setting.name, target_ids[batch], size, digest)
+                key = store.key(setting.name, batch, target_ids[batch], size, digest)
                 stored = store.get(key, functools.partial(_template, output_shapes, batch.size))
             plan.append((setting, n, batch, key, stored))
     n_loaded = sum(stored is not None for *_, stored in plan)

@@ -2,7 +2,7 @@
 so that an interrupted evaluation loses one batch at most and shares of it can be computed apart.
 
     store = EvaluationStore(out / "evaluation", identity)
-    key = store.key(setting, task_ids, size, models)     # what the batch must match to be reused
+    key = store.key(setting, batch, task_ids, size, models)   # what the batch must match to be reused
     part = store.get(key, template)                      # None: missing, damaged or another key
     store.put(key, part, computed)                       # computed: git, device, seconds
 """
@@ -12,6 +12,7 @@ from __future__ import annotations
 import logging
 from collections.abc import Callable, Iterator
 from pathlib import Path
+from typing import NamedTuple
 
 import jax
 import numpy as np
@@ -46,6 +47,13 @@ def batch_identity(
     }
 
 
+class BatchKey(NamedTuple):
+    """A stored batch's file ``name`` and the metadata ``meta`` it must carry to be reused."""
+
+    name: str
+    meta: dict
+
+
 def _without_computed(meta: dict) -> dict:
     return {k: v for k, v in meta.items() if k != "computed"}
 
@@ -57,31 +65,36 @@ class EvaluationStore:
     def __init__(self, folder: Path, identity: dict | None = None):
         self.folder, self.identity = Path(folder), identity
 
-    def key(self, setting: str, task_ids: np.ndarray, size: int, models: str | None) -> dict:
-        """The metadata of batch ``task_ids [tasks]`` of ``setting`` (:func:`batch_identity`)."""
-        return batch_identity(self.identity, setting, task_ids, size, models)
+    def key(
+        self, setting: str, batch: np.ndarray, task_ids: np.ndarray, size: int, models: str | None
+    ) -> BatchKey:
+        """The key of the batch of target-task indices ``batch [tasks]`` (their task ids
+        ``task_ids [tasks]``) of ``setting``: the file ``<setting>_tasks_<first>-<last>.ckpt``
+        (first and last index) and the metadata of :func:`batch_identity`."""
+        name = f"{setting}_tasks_{batch[0]}-{batch[-1]}.ckpt"
+        return BatchKey(name, batch_identity(self.identity, setting, task_ids, size, models))
 
-    def path(self, key: dict) -> Path:
-        """The file of the batch of ``key``: ``<setting>_tasks_<first>-<last>.ckpt``."""
-        return self.folder / f"{key['setting']}_tasks_{key['task_ids'][0]}-{key['task_ids'][-1]}.ckpt"
+    def path(self, key: BatchKey) -> Path:
+        """The file of the batch of ``key``."""
+        return self.folder / key.name
 
-    def get(self, key: dict, template: Callable[[], object]):
+    def get(self, key: BatchKey, template: Callable[[], object]):
         """The batch stored under ``key``, restored into ``template()`` (called only where a
         matching file exists), else None: missing, unreadable or stored under another key (the
         caller computes it again)."""
         path = self.path(key)
         try:
-            if not path.exists() or _without_computed(read_checkpoint_meta(path)) != key:
+            if not path.exists() or _without_computed(read_checkpoint_meta(path)) != key.meta:
                 return None
             return load_checkpoint(path, template())[0]
         except FileFormatError as err:
             log.warning("evaluation batch %s is computed again: %s", path.name, err)
             return None
 
-    def put(self, key: dict, part, computed: dict) -> None:
+    def put(self, key: BatchKey, part, computed: dict) -> None:
         """Store batch ``part`` (a host tree) under ``key``, with ``computed`` (what computed it:
         git state, device, seconds) beside the key, not part of what it must match."""
-        save_checkpoint(self.path(key), part, {**key, "computed": computed})
+        save_checkpoint(self.path(key), part, {**key.meta, "computed": computed})
 
     def metadata(self) -> Iterator[tuple[Path, dict]]:
         """``(path, metadata)`` of every readable stored batch, in file-name order."""
