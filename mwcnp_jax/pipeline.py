@@ -9,7 +9,7 @@ from mwcnp_jax.experiment.batch_sizing import (
 )
 from mwcnp_jax.experiment.chunks import NumericalFaultError
 from mwcnp_jax.experiment.cnp_train import cnp_stage
-from mwcnp_jax.experiment.evaluate import batch_evaluator, batch_output_shapes, evaluate, evaluate_stage
+from mwcnp_jax.experiment.evaluate import batch_evaluator, batch_output_shapes, evaluate
 from mwcnp_jax.experiment.folder import preflight, prepare_run_folder
 from mwcnp_jax.experiment.meta_train import (
     dataset_expectations,
@@ -58,7 +58,6 @@ __all__ = [
     "dataset_expectations",
     "diagnostics_rows",
     "evaluate",
-    "evaluate_stage",
     "fitting_batch_size",
     "initial_states",
     "load_trained",

@@ -17,12 +17,12 @@ from mwcnp_jax.checkpoint import read_checkpoint_meta, save_checkpoint
 from mwcnp_jax.cnp import CNP, CNPConfig, Normalizer
 from mwcnp_jax.config import ExperimentSpec, Setting
 from mwcnp_jax.envs.base import Environment, StepResult
+from mwcnp_jax.experiment.evaluate import evaluate
 from mwcnp_jax.experiment.store import EvaluationStore
 from mwcnp_jax.norml import MetaTrainer, NormlConfig, init_meta_params, inner_update, make_networks
 from mwcnp_jax.pipeline import (
     PhysicsDivergedError,
     check_physics,
-    evaluate_stage,
     models_digest,
     task_batches,
 )
@@ -187,12 +187,14 @@ def line_models():
     return cfg, stack(params), stack(model)
 
 
-def evaluate_line(per_batch: int, **kwargs):
-    """``evaluate_stage`` of one training seed on :class:`DivergingLineEnv` (``kwargs``: its
-    ``keep_rollouts``, ``store`` and ``identity``)."""
+def evaluate_line(per_batch: int, keep_rollouts: bool = True, store=None, identity=None):
+    """The evaluations of ``evaluate`` of one training seed on :class:`DivergingLineEnv`, its
+    batches stored in folder ``store`` under ``identity`` where given."""
     cfg, params, model = line_models()
     eval_cfg = dataclasses.replace(EVAL, tasks_per_batch=per_batch)
-    return evaluate_stage(DivergingLineEnv(), cfg, CNP_CFG, eval_cfg, params, model, SETTINGS, (0,), **kwargs)
+    batches = None if store is None else EvaluationStore(store, identity)
+    args = (DivergingLineEnv(), cfg, CNP_CFG, eval_cfg, params, model, SETTINGS, (0,))
+    return evaluate(*args, keep_rollouts=keep_rollouts, store=batches).evaluations
 
 
 @functools.cache

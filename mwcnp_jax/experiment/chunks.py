@@ -24,6 +24,7 @@ from tqdm.auto import tqdm
 from mwcnp_jax import provenance
 from mwcnp_jax.checkpoint import load_checkpoint, save_checkpoint
 from mwcnp_jax.errors import MwcnpError
+from mwcnp_jax.experiment.stages import Stage
 from mwcnp_jax.experiment.state import checkpoint_meta
 from mwcnp_jax.io import atomic_write_text
 from mwcnp_jax.progress import RunProgress
@@ -155,3 +156,79 @@ def chunk_summary(metrics: dict, chunk: int) -> dict:
         counted = values.dtype == bool or np.issubdtype(values.dtype, np.integer)
         row[name] = int(values.sum()) if counted else float(values.mean())
     return row
+
+
+class ChunkedStage:
+    """A training stage run chunk by chunk. A subclass sets :attr:`stage` (its row of the stage
+    table), :attr:`n_chunks`, :attr:`units_per_chunk` and :attr:`initial` (the state before
+    training), and defines :meth:`step` (a :data:`ChunkStep`); :meth:`before` and
+    :meth:`postfix` are optional."""
+
+    stage: Stage
+    n_chunks: int
+    units_per_chunk: int
+    initial: Any
+
+    def step(self, state, chunk: int) -> tuple[Any, Any, list[dict]]:
+        raise NotImplementedError
+
+    def before(self, state, done_chunks: int, history: list[dict]) -> None:
+        """Called before the chunks after ``done_chunks`` run (a memory check, a first row)."""
+
+    def postfix(self, row: dict) -> dict:
+        """The progress bar's postfix after a chunk of summary ``row``."""
+        return {}
+
+    def run(
+        self,
+        state=None,
+        done_chunks: int = 0,
+        history: list[dict] | None = None,
+        on_chunk: OnChunk | None = None,
+        progress_fn: ProgressFn | None = None,
+    ) -> tuple[Any, list[dict]]:
+        """The chunks after ``done_chunks`` from ``state`` (default :attr:`initial`)
+        -> ``(state, history)`` (:func:`run_chunks`)."""
+        state = self.initial if state is None else state
+        history = [] if history is None else history
+        self.before(state, done_chunks, history)
+        return run_chunks(
+            self.step,
+            state,
+            range(done_chunks, self.n_chunks),
+            label=self.stage.label,
+            unit=self.stage.unit,
+            units_per_chunk=self.units_per_chunk,
+            history=history,
+            postfix=self.postfix,
+            on_chunk=on_chunk,
+            progress_fn=progress_fn,
+        )
+
+    def checkpoint(self, out: Path, identity: dict | None = None) -> ChunkCheckpoint:
+        """This stage's checkpoint and metrics log in run folder ``out``."""
+        return ChunkCheckpoint(
+            self.stage.checkpoint_path(out), self.stage.log_path(out), self.n_chunks, identity
+        )
+
+    def run_saved(
+        self,
+        checkpoint: ChunkCheckpoint,
+        resumed: tuple[Any, int, list[dict]],
+        progress: RunProgress | None = None,
+    ) -> tuple[Any, list[dict]]:
+        """:meth:`run` from ``resumed`` (:meth:`ChunkCheckpoint.resume`'s ``(state, chunks done,
+        history)``), saving ``checkpoint`` after each chunk and printing ``progress``'s lines
+        (default: a ``RunProgress`` of this stage alone) -> ``(state, history)``."""
+        label = self.stage.label
+        progress = progress or RunProgress((label,))
+        state, done_chunks, history = resumed
+        state, history = self.run(
+            state,
+            done_chunks,
+            history,
+            on_chunk=checkpoint.save,
+            progress_fn=progress_lines(progress, label, self.stage.unit, self.units_per_chunk),
+        )
+        progress.stage_done(label)
+        return state, history

@@ -11,7 +11,6 @@ from __future__ import annotations
 import functools
 import logging
 import time
-from pathlib import Path
 from typing import NamedTuple
 
 import jax
@@ -210,35 +209,3 @@ def _evaluate_in_batches(
     if n_loaded and store is not None:
         log.info("evaluation: %d of %d batches loaded from %s", n_loaded, len(plan), store.folder)
     return Evaluation(RunStatus.FINISHED, results)
-
-
-def evaluate_stage(
-    env: Environment,
-    norml_cfg: NormlConfig,
-    cnp_cfg: CNPConfig,
-    eval_cfg: EvalConfig,
-    meta_params,
-    cnp_model,
-    settings: tuple[Setting, ...],
-    seeds: tuple[int, ...],
-    mesh=None,
-    keep_rollouts: bool = True,
-    store: Path | None = None,
-    identity: dict | None = None,
-) -> dict[str, TaskEvaluation]:
-    """:func:`evaluate` of every batch -> its ``evaluations``; with ``store`` (a folder) its
-    batches are stored there under ``identity`` (an :class:`EvaluationStore`)."""
-    batches = None if store is None else EvaluationStore(store, identity)
-    return evaluate(
-        env,
-        norml_cfg,
-        cnp_cfg,
-        eval_cfg,
-        meta_params,
-        cnp_model,
-        settings,
-        seeds,
-        mesh,
-        keep_rollouts,
-        batches,
-    ).evaluations

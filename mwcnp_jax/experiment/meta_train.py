@@ -16,15 +16,7 @@ import numpy as np
 
 from mwcnp_jax.data import DatasetWriter
 from mwcnp_jax.envs.base import Environment
-from mwcnp_jax.experiment.chunks import (
-    ChunkCheckpoint,
-    OnChunk,
-    ProgressFn,
-    check_skipped,
-    chunk_summary,
-    progress_lines,
-    run_chunks,
-)
+from mwcnp_jax.experiment.chunks import ChunkedStage, ProgressFn, check_skipped, chunk_summary
 from mwcnp_jax.experiment.stages import Stage, dataset_dir, meta_train_chunks
 from mwcnp_jax.experiment.state import fold_all, initial_meta_state, seed_keys, seed_map
 from mwcnp_jax.memory import check_memory
@@ -79,10 +71,13 @@ def diagnostics_rows(
     return rows
 
 
-class MetaTraining:
+class MetaTraining(ChunkedStage):
     """Meta-training of ``seeds`` under ``norml_cfg`` in chunks of ``chunk_iterations``
-    meta-iterations: :attr:`initial` (the states before training, leaves ``[seeds, ...]``),
-    :attr:`n_chunks` and :meth:`step`, the chunk loop's step."""
+    meta-iterations (a :class:`~mwcnp_jax.experiment.chunks.ChunkedStage`): ``initial`` holds
+    the states before training (leaves ``[seeds, ...]``); each chunk's rows are its summary and
+    :func:`diagnostics_rows`; ``log_fn`` receives the logged task batches."""
+
+    stage = STAGE
 
     def __init__(
         self,
@@ -92,91 +87,60 @@ class MetaTraining:
         chunk_iterations: int,
         diagnostics_every: int = 10,
         mesh=None,
+        log_fn: LogFn | None = None,
     ):
-        self.env, self.norml_cfg, self.seeds, self.mesh = env, norml_cfg, seeds, mesh
-        self.chunk_iterations, self.diagnostics_every = chunk_iterations, diagnostics_every
+        self.env, self.norml_cfg, self.seeds, self.log_fn = env, norml_cfg, seeds, log_fn
+        self.units_per_chunk, self.diagnostics_every = chunk_iterations, diagnostics_every
         trainer = MetaTrainer(env, norml_cfg, mesh)
         self.root_keys = seed_keys(seeds, STAGE)
         self.n_chunks = meta_train_chunks(norml_cfg.n_iterations, chunk_iterations)
         self.initial = initial_meta_state(trainer, seeds)
         # every divides chunk_iterations or is a multiple of it
-        self.stride = min(norml_cfg.log_every_iterations, chunk_iterations)
+        stride = self.stride = min(norml_cfg.log_every_iterations, chunk_iterations)
 
         def run_and_subsample(state, key, initial_policy):
             state, metrics, batch_log = trainer.run(state, key, chunk_iterations, initial_policy)
-            return (
-                state,
-                metrics,
-                jax.tree_util.tree_map(lambda x: x[self.stride - 1 :: self.stride], batch_log),
-            )
+            return state, metrics, jax.tree_util.tree_map(lambda x: x[stride - 1 :: stride], batch_log)
 
-        self.run = jax.jit(seed_map(run_and_subsample, len(seeds)))
+        self.run_chunk = jax.jit(seed_map(run_and_subsample, len(seeds)))
 
-    def check_memory(self, state, done_chunks: int) -> None:
+    def before(self, state, done_chunks: int, history: list[dict]) -> None:
         """Refuse (``MemoryBudgetError``) a chunk that cannot fit the device's free memory."""
         cfg = self.norml_cfg
         check_memory(
-            self.run,
+            self.run_chunk,
             (state, fold_all(self.root_keys, done_chunks + 1), self.initial.params.policy),
-            f"a meta-train chunk ({self.chunk_iterations} iterations x {cfg.tasks_per_iteration} tasks x "
+            f"a meta-train chunk ({self.units_per_chunk} iterations x {cfg.tasks_per_iteration} tasks x "
             f"{cfg.rollouts_per_task} rollouts x {len(self.seeds)} seeds)",
             "lower norml.tasks_per_iteration, norml.rollouts_per_task, --seeds or --meta-chunk-iterations",
         )
 
-    def step(self, log_fn: LogFn | None = None):
-        """The chunk loop's step (:data:`mwcnp_jax.experiment.chunks.ChunkStep`): rows are the
-        chunk's summary and :func:`diagnostics_rows`; ``log_fn`` receives the logged task batches."""
-        every, chunk_iterations = self.norml_cfg.log_every_iterations, self.chunk_iterations
+    def postfix(self, row: dict) -> dict:
+        return {"post": f"{row['post_update_return']:.2f}"}
 
-        def run_chunk(state, chunk):
-            keys = fold_all(self.root_keys, chunk + 1)
-            state, metrics, batch_log = self.run(state, keys, self.initial.params.policy)
-            # log leaves [seeds, chunk_iterations // stride, tasks, ...]
-            metrics, batch_log, host_state = to_host((metrics, batch_log, state))
-            check_skipped(STAGE.label, metrics, chunk)
-            iterations = chunk * chunk_iterations + np.arange(self.stride - 1, chunk_iterations, self.stride)
-            logged = (iterations + 1) % every == 0
-            if logged.any() and log_fn is not None:
-                for i in range(len(self.seeds)):
-                    log_fn(
-                        i, jax.tree_util.tree_map(lambda x, i=i: x[i][logged], batch_log), iterations[logged]
-                    )
-            diagnostics = metrics.pop("diagnostics")
-            rows = diagnostics_rows(
-                {**metrics, **diagnostics},
-                self.seeds,
-                chunk * chunk_iterations,
-                self.diagnostics_every,
-                self.norml_cfg.n_iterations - 1,
-            )
-            summary = {**chunk_summary(metrics, chunk), "physics_backend": physics_backend(self.env)}
-            return state, host_state, [summary, *rows]
-
-        return run_chunk
-
-    def run_chunks(
-        self,
-        state,
-        done_chunks: int = 0,
-        history: list[dict] | None = None,
-        log_fn: LogFn | None = None,
-        on_chunk: OnChunk | None = None,
-        progress_fn: ProgressFn | None = None,
-    ):
-        """The chunks after ``done_chunks`` from ``state`` -> ``(state, history)``."""
-        self.check_memory(state, done_chunks)
-        return run_chunks(
-            self.step(log_fn),
-            state,
-            range(done_chunks, self.n_chunks),
-            label=STAGE.label,
-            unit=STAGE.unit,
-            units_per_chunk=self.chunk_iterations,
-            history=history,
-            postfix=lambda row: {"post": f"{row['post_update_return']:.2f}"},
-            on_chunk=on_chunk,
-            progress_fn=progress_fn,
+    def step(self, state, chunk: int):
+        chunk_iterations, every = self.units_per_chunk, self.norml_cfg.log_every_iterations
+        keys = fold_all(self.root_keys, chunk + 1)
+        state, metrics, batch_log = self.run_chunk(state, keys, self.initial.params.policy)
+        # log leaves [seeds, chunk_iterations // stride, tasks, ...]
+        metrics, batch_log, host_state = to_host((metrics, batch_log, state))
+        check_skipped(STAGE.label, metrics, chunk)
+        iterations = chunk * chunk_iterations + np.arange(self.stride - 1, chunk_iterations, self.stride)
+        logged = (iterations + 1) % every == 0
+        if logged.any() and self.log_fn is not None:
+            for i in range(len(self.seeds)):
+                seed_log = jax.tree_util.tree_map(lambda x, i=i: x[i][logged], batch_log)
+                self.log_fn(i, seed_log, iterations[logged])
+        diagnostics = metrics.pop("diagnostics")
+        rows = diagnostics_rows(
+            {**metrics, **diagnostics},
+            self.seeds,
+            chunk * chunk_iterations,
+            self.diagnostics_every,
+            self.norml_cfg.n_iterations - 1,
         )
+        summary = {**chunk_summary(metrics, chunk), "physics_backend": physics_backend(self.env)}
+        return state, host_state, [summary, *rows]
 
 
 def meta_train(
@@ -193,8 +157,8 @@ def meta_train(
     """Meta-train one NoRML agent per seed, without files -> ``(MetaTrainState [seeds], history)``
     (the history as :func:`meta_train_stage`'s). ``norml_cfg.n_iterations`` must be a multiple of
     ``chunk_iterations``; ``log_fn`` receives every logged task batch."""
-    training = MetaTraining(env, norml_cfg, seeds, chunk_iterations, diagnostics_every, mesh)
-    return training.run_chunks(training.initial, log_fn=log_fn, progress_fn=progress_fn)
+    training = MetaTraining(env, norml_cfg, seeds, chunk_iterations, diagnostics_every, mesh, log_fn)
+    return training.run(progress_fn=progress_fn)
 
 
 def append_log(
@@ -241,7 +205,7 @@ def meta_train_stage(
     ``diagnostics_every`` iterations (``{iteration, seed, ...}``).
     """
     training = MetaTraining(env, norml_cfg, seeds, chunk_iterations, diagnostics_every, mesh)
-    checkpoint = ChunkCheckpoint(STAGE.checkpoint_path(out), STAGE.log_path(out), training.n_chunks, identity)
+    checkpoint = training.checkpoint(out, identity)
     state, done_chunks, history = checkpoint.resume(training.initial, STAGE.label)
     writers = [
         DatasetWriter(
@@ -263,16 +227,8 @@ def meta_train_stage(
     for writer in writers:
         writer.truncate(done_chunks * chunk_iterations)
     table = np.asarray(env.describe_tasks(env.task_params(jnp.arange(env.n_tasks))), np.float32)
-    progress = progress or RunProgress((STAGE.label,))
-    state, history = training.run_chunks(
-        state,
-        done_chunks,
-        history,
-        log_fn=lambda i, batch_log, iterations: append_log(writers[i], table, batch_log, iterations),
-        on_chunk=checkpoint.save,
-        progress_fn=progress_lines(progress, STAGE.label, STAGE.unit, chunk_iterations),
-    )
-    progress.stage_done(STAGE.label)
+    training.log_fn = lambda i, batch_log, iterations: append_log(writers[i], table, batch_log, iterations)
+    state, history = training.run_saved(checkpoint, (state, done_chunks, history), progress)
     for writer in writers:
         writer.finish()
     return state.params, history
