@@ -6,11 +6,13 @@ and callbacks after each chunk for what the caller keeps (a checkpoint, a log, p
 
 ``step(state, chunk) -> (state, host_state, rows)`` runs one chunk; ``rows`` (the chunk's summary
 first) join the history. :class:`ChunkCheckpoint` is the run folder's callback: it saves the
-host state with the history after each chunk and resumes from it.
+host state with the history after each chunk and resumes from it. :class:`ChunkedStage` is a
+training stage on top: its step, chunk count and initial state, run fresh or from a checkpoint.
 """
 
 from __future__ import annotations
 
+import abc
 import json
 import logging
 import time
@@ -158,7 +160,7 @@ def chunk_summary(metrics: dict, chunk: int) -> dict:
     return row
 
 
-class ChunkedStage:
+class ChunkedStage(abc.ABC):
     """A training stage run chunk by chunk. A subclass sets :attr:`stage` (its row of the stage
     table), :attr:`n_chunks`, :attr:`units_per_chunk` and :attr:`initial` (the state before
     training), and defines :meth:`step` (a :data:`ChunkStep`); :meth:`before` and
@@ -169,11 +171,14 @@ class ChunkedStage:
     units_per_chunk: int
     initial: Any
 
+    @abc.abstractmethod
     def step(self, state, chunk: int) -> tuple[Any, Any, list[dict]]:
-        raise NotImplementedError
+        """One chunk: ``(state, chunk) -> (state, host_state, rows)``."""
 
     def before(self, state, done_chunks: int, history: list[dict]) -> None:
-        """Called before the chunks after ``done_chunks`` run (a memory check, a first row)."""
+        """Called before the chunks after ``done_chunks`` run (a memory check, a first row);
+        by default nothing."""
+        return None
 
     def postfix(self, row: dict) -> dict:
         """The progress bar's postfix after a chunk of summary ``row``."""
