@@ -1,7 +1,7 @@
 """The CNP trained in float32 and in bfloat16 on a finished run's own dataset: validation NLL and
 wall time of each, side by side in one process.
 
-Both trainings are the pipeline's CNP stage (``pipeline.cnp_stage``: the run's CNP config, its
+Both trainings are the pipeline's CNP stage (``mwcnp_jax.experiment.cnp_train.cnp_stage``: the run's CNP config, its
 seeds, the same batches from the same keys), differing only in ``CNPConfig.compute_dtype``;
 each writes its checkpoints into a scratch folder whose ``dataset`` links to the run's, so the
 run itself is not touched. The question it answers: may bfloat16 be the GPU default, i.e. does

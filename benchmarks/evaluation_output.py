@@ -1,6 +1,6 @@
 """What one evaluation batch brings back to the host, with and without its rollouts.
 
-``mwcnp_jax.pipeline.batch_evaluator`` returns per (training seed, target task, evaluation seed)
+``mwcnp_jax.experiment.evaluate.batch_evaluator`` returns per (training seed, target task, evaluation seed)
 the methods' returns, episode lengths and physics counts, and, where a figure draws them, the
 rollouts (the real adaptation rollout, the imagined ones, each method's first evaluation rollout).
 This sizes both from the output's shapes (``jax.eval_shape``: nothing is run) for each

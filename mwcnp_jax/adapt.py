@@ -57,7 +57,7 @@ class EvalConfig:
     tasks_per_batch: int = 25
     """The most target tasks evaluated per compiled call (the progress bar advances per batch);
     0: all target tasks in one call. Fewer are taken where that many would not fit the device's
-    free memory, or run out of it (``pipeline.evaluate_stage``). With ``threefry2x32`` keys
+    free memory, or run out of it (``mwcnp_jax.experiment.evaluate.evaluate``). With ``threefry2x32`` keys
     (the experiments' default) a task's draws do not depend on the batch; with ``rbg`` they do, so an ``rbg`` result is reproduced
     with the same value (earlier runs evaluated all target tasks in one call: 0)."""
 

@@ -164,7 +164,7 @@ def _write_unfinished_run(
 ) -> Path:
     """A point run stopped during its evaluation: ``config.json`` and batches of ``per_batch``
     target tasks from ``first_task`` of the methods' ``returns [seeds, tasks, eval_seeds]``, as
-    ``evaluate_stage`` stores them, and one batch left over from an earlier eval config."""
+    the evaluation (``mwcnp_jax.experiment.evaluate.evaluate``) stores them, and one batch left over from an earlier eval config."""
     config = {"env": {"name": "point"}, "eval": {"n_seeds": 2}, "diagnostics_every": 10}
     (folder / "evaluation").mkdir(parents=True)
     (folder / "config.json").write_text(json.dumps(config))

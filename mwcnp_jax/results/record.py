@@ -82,7 +82,7 @@ def offset_pre_pairs(record: dict) -> list[tuple[str, dict]]:
 
 def partial_record(stored: dict[str, dict], metric: str) -> dict:
     """The rows of an unfinished evaluation, on the target tasks every setting has stored:
-    ``stored`` as from :func:`mwcnp_jax.pipeline.stored_evaluation` -> a record with the results
+    ``stored`` as from :func:`mwcnp_jax.experiment.store.stored_evaluation` -> a record with the results
     record's ``metric``, ``target_task_ids`` and ``rows`` (``per_task``, ``per_train_seed_mean``),
     which :func:`paired_rows` reads."""
     task_ids = sorted(set.intersection(*(set(part["task_ids"]) for part in stored.values())))
