@@ -62,9 +62,9 @@ class EvalConfig:
     with the same value (earlier runs evaluated all target tasks in one call: 0)."""
 
     imagination_clip: float = 0.0
-    """Imagined observations are clipped to the dataset's ``obs_mean +- imagination_clip *
-    obs_std`` (the CNP's normaliser), keeping imagined states within the data's support; 0: not
-    clipped (the paper)."""
+    """Imagined observations are clipped to the dataset's
+    ``obs_mean +- imagination_clip * obs_std`` (the CNP's normaliser), keeping imagined states
+    within the data's support; 0: not clipped (the paper)."""
 
     RANGES: ClassVar[dict[str, str]] = {
         "n_adaptation_rollouts": "[2, inf)",  # 1 real + at least one imagined

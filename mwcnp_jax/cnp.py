@@ -314,8 +314,9 @@ def sample_batch(key: jax.Array, data: DeviceDataset, cfg: CNPConfig) -> CNPBatc
 
 
 def sample_batch_with(key: jax.Array, gather, n_valid: jax.Array, n_rows: int, cfg: CNPConfig) -> CNPBatch:
-    """:func:`sample_batch`'s random draws with the gather left to ``gather(rows [B], cols [B, n])
-    -> (obs, action, next_obs, done)``, each ``[B, n, ...]`` (``done`` bool)."""
+    """:func:`sample_batch`'s random draws with the gather left to
+    ``gather(rows [B], cols [B, n]) -> (obs, action, next_obs, done)``, each ``[B, n, ...]``
+    (``done`` bool)."""
     batch_key, ctx_key, tgt_key, size_key = jax.random.split(key, 4)
     rows = jax.random.randint(batch_key, (cfg.batch_tasks,), 0, n_rows)
     row_valid = n_valid[rows]

@@ -1,8 +1,8 @@
 """JAX's persistent compilation cache for the experiments and benchmarks: compiled programs are
 kept on disk, so a second run of the same command loads them instead of compiling again.
 
-The cache is on by default in the entry points (``experiments.cli.run_main``, ``python -m
-benchmarks``), in ``<user cache folder>/mwcnp_jax/jax`` (:func:`default_cache_dir`). Off with the
+The cache is on by default in the entry points (``experiments.cli.run_main``,
+``python -m benchmarks``), in ``<user cache folder>/mwcnp_jax/jax`` (:func:`default_cache_dir`). Off with the
 environment variable ``MWCNP_JAX_COMPILATION_CACHE=0`` or an experiment's
 ``--no-compilation-cache`` flag. A folder the user names with ``JAX_COMPILATION_CACHE_DIR`` (or
 ``jax.config.update("jax_compilation_cache_dir", ...)`` before the call) is kept, and so is a

@@ -37,10 +37,11 @@ def _prefixed(row: dict, quantity: str) -> dict[str, float]:
 
 
 def convergence_summary(history: Sequence[dict] | None) -> dict | None:
-    """The last logged row of every seed, reduced to the convergence quantities -> ``{seed (str):
-    {iteration, moved_rms: {group: v}, moved_max, summed_lr, outer_lr, clip_fraction: {epoch_k: v},
-    approx_kl, offset_cos: {group: v}}}``, an absent quantity ``None`` (``{}`` for the groups);
-    ``None`` when no row carries ``summed_lr`` or an offset cosine."""
+    """The last logged row of every seed, reduced to the convergence quantities
+    -> ``{seed (str): {iteration, moved_rms, moved_max, summed_lr, outer_lr, clip_fraction, approx_kl, offset_cos}}``
+    (``moved_rms``, ``moved_max`` and ``offset_cos``: ``{group: v}``; ``clip_fraction``:
+    ``{epoch_k: v}``), an absent quantity ``None`` (``{}`` for the groups); ``None`` when no row
+    carries ``summed_lr`` or an offset cosine."""
     summary = {}
     for seed, row in last_rows(history or []).items():
         entry = {

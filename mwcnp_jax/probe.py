@@ -68,8 +68,8 @@ def policy_returns(
     n_rollouts: int,
 ) -> jax.Array:
     """Mean undiscounted return of real rollouts of each policy ``[P, ...]`` in each task
-    ``[tasks, ...]`` -> ``[P, tasks]``. Task ``i`` uses ``split(fold_in(key, task_indices[i]),
-    n_rollouts)`` for every policy. Pure, not jitted."""
+    ``[tasks, ...]`` -> ``[P, tasks]``. Task ``i`` uses
+    ``split(fold_in(key, task_indices[i]), n_rollouts)`` for every policy. Pure, not jitted."""
     nets = make_networks(env, norml_cfg)
 
     def one(policy, params, index):
@@ -114,8 +114,8 @@ def probe(
     ``initial``: :func:`initial_policies` of all the run's seeds (leaves ``[seeds, ...]``);
     ``seed_indices``: which of the run's training seeds to probe (indices into its seed axis);
     ``metric``: the experiment's metric (a loss is minus the return). ``scales`` must differ and
-    contain 1 (the comparison's reference). The record holds ``rows`` (one per policy: ``per_task
-    [seeds][tasks]``, ``per_train_seed [seeds]``, ``mean``), ``versus_k1`` (per seed, every other
+    contain 1 (the comparison's reference). The record holds ``rows`` (one per policy:
+    ``per_task [seeds][tasks]``, ``per_train_seed [seeds]``, ``mean``), ``versus_k1`` (per seed, every other
     policy's paired difference to ``k = 1`` over the tasks, :func:`mwcnp_jax.report.paired_difference`),
     ``stopped_short`` (the seeds where some ``k > 1`` is better than ``k = 1`` with its 95%
     interval over the tasks excluding zero) and ``gains`` (None without a nominal observation).

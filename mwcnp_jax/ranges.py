@@ -1,7 +1,7 @@
 """Valid ranges of config fields, written once beside the fields as interval strings.
 
-A config dataclass lists ``RANGES: ClassVar[dict[str, str]]``, e.g. ``{"gamma": "(0, 1]",
-"n_steps": "(0, inf)"}``, and its ``__post_init__`` calls :func:`check_ranges`. Brackets are
+A config dataclass lists ``RANGES: ClassVar[dict[str, str]]``, e.g.
+``{"gamma": "(0, 1]", "n_steps": "(0, inf)"}``, and its ``__post_init__`` calls :func:`check_ranges`. Brackets are
 closed, parentheses open; a float must also be finite unless the interval closes on ``inf``; a
 tuple field (layer widths) must have every element in range. The message names the field as the
 command line spells its section: ``norml.gamma must be in (0, 1], got 1.5``.

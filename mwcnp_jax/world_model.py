@@ -69,8 +69,8 @@ def open_loop_predictions(
     noise_scale: float | jax.Array = 0.0,
 ) -> tuple[jax.Array, jax.Array, jax.Array]:
     """The model stepped ``k_max`` times from the real observation at each of ``starts [S]``
-    (int) of ``rollout [T]``, with the rollout's actions -> ``(predicted [S, k_max, obs_dim],
-    real [S, k_max, obs_dim], valid [S, k_max])``.
+    (int) of ``rollout [T]``, with the rollout's actions
+    -> ``(predicted [S, k_max, obs_dim], real [S, k_max, obs_dim], valid [S, k_max])``.
 
     ``predicted[i, j]`` is the prediction of ``rollout.next_obs[starts[i] + j]``; ``valid`` is
     ``rollout.mask`` there (False past the rollout's end). ``noise_scale`` 0 follows the

@@ -71,8 +71,8 @@ class PhysicsConfig:
     """What every physics engine of the Walker needs: timing, solver options, derived constants.
 
     ``frame_skip`` physics steps of ``timestep`` seconds make one env step. The solver settings
-    apply to every engine alike (native MuJoCo's own defaults are ``iterations=100,
-    ls_iterations=50, eulerdamp=True``).
+    apply to every engine alike (native MuJoCo's own defaults are
+    ``iterations=100, ls_iterations=50, eulerdamp=True``).
     """
 
     timestep: float = 0.004
