@@ -7,7 +7,7 @@ partitioner spreads the work; parameters stay replicated. With one device :func:
 returns ``None`` and every call here is the identity, so a single device costs nothing.
 
 Multi-host runs: call ``jax.distributed.initialize()`` in every process before anything else
-(see docs/GUIDE.md); ``jax.devices()`` then lists every host's devices and the same mesh spans them.
+(see docs/recipes.md, "Many seeds and devices"); ``jax.devices()`` then lists every host's devices and the same mesh spans them.
 """
 
 from __future__ import annotations
