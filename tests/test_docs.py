@@ -54,7 +54,7 @@ def broken_links(page: Path) -> list[str]:
 
 def test_slug_is_githubs():
     assert slug("The test protocol (`--eval.*`)") == "the-test-protocol---eval"
-    assert slug("The outer update ([outer_update_gpu/](outer_update_gpu/))") == "the-outer-update-outer_update_gpu"
+    assert slug("Runs ([outer_update_gpu/](outer_update_gpu/))") == "runs-outer_update_gpu"
 
 
 def test_every_relative_link_resolves():
