@@ -609,7 +609,7 @@ def test_readme_load_run_example(finished_run, capsys):
 
     code = readme_example("load_run")
     assert '"runs/point"' in code
-    exec(compile(code.replace('"runs/point"', repr(str(finished_run))), "docs/GUIDE.md", "exec"), {})
+    exec(compile(code.replace('"runs/point"', repr(str(finished_run))), "docs/quickstart.md", "exec"), {})
     assert capsys.readouterr().out.strip() == "(2,)"
 
 

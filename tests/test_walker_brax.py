@@ -137,7 +137,7 @@ def test_registered_with_brax():
 def test_readme_brax_example(capsys):
     from test_readme_example import readme_example
 
-    exec(compile(readme_example("brax"), "docs/GUIDE.md", "exec"), {})
+    exec(compile(readme_example("brax"), "docs/quickstart.md", "exec"), {})
     assert capsys.readouterr().out.strip() == "(4, 17)"
 
 
