@@ -3,8 +3,13 @@
 from __future__ import annotations
 
 import re
+import subprocess
+import sys
 from pathlib import Path
 from urllib.parse import unquote
+
+import pytest
+from test_readme_example import PAGES as EXAMPLE_PAGES
 
 ROOT = Path(__file__).parents[1]
 PAGES = (
@@ -64,3 +69,24 @@ def test_every_relative_link_resolves():
 
 def test_readme_is_a_front_door():
     assert len((ROOT / "README.md").read_bytes()) <= 6 * 1024
+
+
+EXAMPLES = [
+    (page, match.group(1), match.group(2))
+    for page in EXAMPLE_PAGES
+    for match in re.finditer(r"<!-- example: (\S+) -->\s*```python\n(.*?)```", page.read_text(), re.S)
+]
+
+
+@pytest.mark.parametrize(("page", "name", "code"), EXAMPLES, ids=[name for _, name, _ in EXAMPLES])
+def test_example_is_lint_and_format_clean(page, name, code):
+    """Each example passes the project's ruff lint and format settings, as a file of its own."""
+    for command in (["check", "--quiet"], ["format", "--check", "--quiet"]):
+        result = subprocess.run(
+            [sys.executable, "-m", "ruff", *command, "--stdin-filename", f"docs/{name}.py", "-"],
+            input=code,
+            capture_output=True,
+            text=True,
+            cwd=ROOT,
+        )
+        assert result.returncode == 0, f"{page.name}, example {name}: {result.stdout}{result.stderr}"
