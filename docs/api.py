@@ -18,16 +18,25 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))  # this checkout's mwcnp_jax, before an installed one
 
 import pdoc  # noqa: E402
+import pdoc.extract  # noqa: E402
 import pdoc.render  # noqa: E402
 
 import mwcnp_jax  # noqa: E402
 
 
 def modules() -> list[str]:
-    """``mwcnp_jax`` and every public module below it (no part of its name private), by name."""
+    """The names to hand pdoc so that ``mwcnp_jax`` and every public module below it (no part of
+    its name private) get one page each: pdoc walks a listed package's submodules itself unless
+    the package's ``__all__`` leaves them out, so those it reaches are not listed again."""
     below = pkgutil.walk_packages(mwcnp_jax.__path__, "mwcnp_jax.")
     public = (m.name for m in below if not any(part.startswith("_") for part in m.name.split(".")))
-    return ["mwcnp_jax", *sorted(public)]
+    listed: list[str] = []
+    reached: set[str] = set()
+    for name in ["mwcnp_jax", *sorted(public)]:
+        if name not in reached:
+            listed.append(name)
+            reached.update(pdoc.extract.walk_specs([name]))
+    return listed
 
 
 def main(argv: list[str]) -> None:

@@ -68,8 +68,11 @@ def test_evaluate_run(tmp_path, capsys):
     assert all(float(loss) >= 0 for loss in rows.values())  # the point's loss: minus a return <= 0
 
 
-def test_add_method(capsys):
+def test_add_method(monkeypatch, capsys):
+    from mwcnp_jax import methods
+
+    monkeypatch.setattr(methods, "METHODS", methods.METHODS)  # the registry as it was, after the test
     run_example("add_method")
-    assert capsys.readouterr().out.strip() == (
-        "['DATA', 'IMAGINED', 'MWCNP', 'NORML-1', 'OFFSET', 'ORACLE', 'PRE'] (10,)"
-    )
+    printed = capsys.readouterr().out.strip().splitlines()
+    assert printed[0] == "['DATA', 'IMAGINED', 'MWCNP', 'NORML-1', 'OFFSET', 'ORACLE', 'PRE'] (10, 1)"
+    assert "('IMAGINED', 'MWCNP')" in printed[1]

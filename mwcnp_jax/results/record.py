@@ -1,11 +1,10 @@
 """The ``results.json`` record of a run, and the paired differences between its methods.
 
 ``results.json`` is an object ``{env, metric, rows, ...}``; each row is
-``{setting, method, mean, std, median, n_tasks, n_seeds, per_task, per_task_std, frac_worse_than_pre,
-n_train_seeds, per_train_seed_mean, mean_ci95, diverged_steps, real_steps}``. ``n_seeds`` counts
-every (training seed, evaluation seed) pair; ``per_task`` is the metric of every target task
-averaged over them, in task order, and ``per_task_std`` its std over them; mean, std and median
-are taken over ``per_task``; ``frac_worse_than_pre`` counts cases whose adapted policy scored
+``{setting, method, mean, std, median, n_tasks, n_seeds, per_task, per_task_std, frac_worse_than_pre, n_train_seeds, per_train_seed_mean, mean_ci95, diverged_steps, real_steps}``.
+``n_seeds`` counts every (training seed, evaluation seed) pair; ``per_task`` is the metric of
+every target task averaged over them, in task order, and ``per_task_std`` its std over them; mean,
+std and median are taken over ``per_task``; ``frac_worse_than_pre`` counts cases whose adapted policy scored
 worse than the unadapted meta-policy; ``mean_ci95`` is the 95% Student-t interval of the mean over
 independent training seeds (``null`` for one seed). ``paired`` holds
 ``{setting, a, b, mean, ci95, frac_tasks_better, n_tasks, train_seed_ci95}``: the per-task
@@ -66,8 +65,8 @@ def paired_rows(record: dict) -> list[dict]:
 
 
 def offset_pre_pairs(record: dict) -> list[tuple[str, dict]]:
-    """``OFFSET - PRE`` of every setting of a results record that has both rows -> ``[(setting,
-    paired difference with its train_seed_ci95)]``."""
+    """``OFFSET - PRE`` of every setting of a results record that has both rows
+    -> ``[(setting, paired difference with its train_seed_ci95)]``."""
     rows = {(row["setting"], row["method"]): row for row in record["rows"]}
     found = []
     for setting in settings_of(record):
@@ -118,8 +117,8 @@ def on_tasks(record: dict, task_ids: list[int]) -> dict:
 
 
 def physics_summary(evaluations: dict, meta_history: list | None) -> dict:
-    """Diverged physics steps per stage: ``{"meta_train", "evaluation"}`` -> ``{"diverged",
-    "steps", "fraction"}`` (``meta_train`` from the chunk rows of ``logs/meta_train.jsonl``; None
+    """Diverged physics steps per stage: ``{"meta_train", "evaluation"}``
+    -> ``{"diverged", "steps", "fraction"}`` (``meta_train`` from the chunk rows of ``logs/meta_train.jsonl``; None
     where those rows carry no count)."""
 
     def entry(diverged: int, steps: int) -> dict:
