@@ -12,6 +12,14 @@ episode, trained with binary cross-entropy on the dataset's ``done`` flags. Imag
 when it exceeds ``termination_threshold`` or when the environment's own rule fires on the
 predicted observation: the environment's rule alone cannot see a hidden state such as the true
 cart-pole angle.
+
+With ``rollout_steps = k > 1`` the loss also scores the model on its own predictions: from each
+target transition it is stepped ``k - 1`` more times along the dataset's real actions of the same
+episode, from its predicted next observation (the mean, plus ``rollout_noise`` times a
+reparameterised sample of the predicted Gaussian), and the NLL of each real observation under the
+prediction from the imagined one joins the loss, weighted by ``rollout_weight``, gradients
+flowing through the whole rollout. Consecutive dataset rows ``j, j + 1`` belong to one episode
+when ``next_obs[j] == obs[j + 1]`` and ``j`` did not end it (``DeviceDataset.run_length``).
 """
 
 from __future__ import annotations
@@ -70,6 +78,15 @@ class CNPConfig:
     """An imagined rollout ends when the termination head's probability exceeds this."""
     compute_dtype: Literal["float32", "bfloat16"] = "float32"
     """The networks' computation dtype; parameters, the latent mean, the loss and Adam stay float32."""
+    rollout_steps: int = 1
+    """Prediction steps scored from each target: 1 is the one-step loss (the paper's); k > 1 also
+    steps the model k - 1 times on its own predictions along the episode's real actions and
+    scores the real observations there."""
+    rollout_weight: float = 1.0
+    """Weight of the mean NLL of the steps after the first (with ``rollout_steps`` > 1)."""
+    rollout_noise: float = 0.0
+    """Scale of the predicted standard deviation in the imagined states of the training rollout:
+    0 follows the predicted mean, 1 samples the predicted Gaussian (reparameterised)."""
 
     RANGES: ClassVar[dict[str, str]] = {
         "encoder_hidden": "(0, inf)",
@@ -87,6 +104,9 @@ class CNPConfig:
         "validation_batches": "(0, inf)",
         "termination_weight": "[0, inf)",
         "termination_threshold": "(0, 1)",
+        "rollout_steps": "(0, inf)",
+        "rollout_weight": "[0, inf)",
+        "rollout_noise": "[0, inf)",
     }
 
     def __post_init__(self):
@@ -141,12 +161,23 @@ class ContextBatch(NamedTuple):
     mask: jax.Array
 
 
+class RolloutBatch(NamedTuple):
+    """The real steps after each target transition; leading axes ``[..., n_targets, rollout_steps - 1]``."""
+
+    action: jax.Array  # [..., act_dim]: the real action of the step
+    next_obs: jax.Array  # [..., obs_dim]: the real observation it led to
+    mask: jax.Array  # bool: the step is in the target's episode
+    noise: jax.Array  # [..., obs_dim]: standard normal draws for the imagined observation it starts from
+
+
 class CNPBatch(NamedTuple):
-    """A training batch: ``context`` ``[B, max_context]`` and ``target`` ``[B, n_targets]``."""
+    """A training batch: ``context`` ``[B, max_context]``, ``target`` ``[B, n_targets]`` and,
+    with ``rollout_steps`` > 1, ``rollout`` ``[B, n_targets, rollout_steps - 1]``."""
 
     context: ContextBatch
     target: ContextBatch
     target_done: jax.Array  # [B, n_targets] bool: the target transition ended its episode
+    rollout: RolloutBatch | None = None
 
 
 def fit_normalizer(obs: np.ndarray, action: np.ndarray, next_obs: np.ndarray, mask: np.ndarray) -> Normalizer:
@@ -226,6 +257,10 @@ class CNP:
         imagined rollouts cannot drift where the data never moved -> ``[obs_dim]``."""
         return jnp.where(norm.delta_std > STD_FLOOR, norm.delta_std, 0.0)
 
+    def _step_obs(self, norm: Normalizer, obs: jax.Array, change: jax.Array) -> jax.Array:
+        """The observation after ``obs`` for a standardised ``change`` -> ``obs.shape``."""
+        return obs + norm.delta_mean + self._change_scale(norm) * change
+
     def predict(self, model: CNPModel, latent: jax.Array, obs: jax.Array, action: jax.Array):
         """Next-observation Gaussian for ``obs [..., obs_dim]`` -> ``(mean, std)`` in obs units."""
         norm = model.normalizer
@@ -246,32 +281,88 @@ class CNP:
         norm = model.normalizer
         mu, sigma, done_logit = self._standardised_prediction(model, latent, obs, action)
         noise = jax.random.normal(key, mu.shape, mu.dtype)
-        next_obs = obs + norm.delta_mean + self._change_scale(norm) * (mu + noise_scale * sigma * noise)
+        next_obs = self._step_obs(norm, obs, mu + noise_scale * sigma * noise)
         return next_obs, jax.nn.sigmoid(done_logit) > self.cfg.termination_threshold
 
     def task_losses(
-        self, model: CNPModel, context: ContextBatch, target: ContextBatch, target_done: jax.Array
-    ) -> tuple[jax.Array, jax.Array]:
-        """Mean NLL (standardised units) and termination cross-entropy per target -> ``([], [])``."""
+        self,
+        model: CNPModel,
+        context: ContextBatch,
+        target: ContextBatch,
+        target_done: jax.Array,
+        rollout: RolloutBatch | None = None,
+    ) -> tuple[jax.Array, ...]:
+        """Mean NLL (standardised units) and termination cross-entropy per target -> ``([], [])``;
+        with ``rollout`` ``[n_targets, k - 1]`` also the mean NLL of its valid steps
+        (:meth:`rollout_nll`) -> ``([], [], [])``."""
         latent = self.latent(model, context)
         mu, sigma, done_logit = self._standardised_prediction(model, latent, target.obs, target.action)
         norm = model.normalizer
         delta = self._standardised_delta(norm, target.obs, target.next_obs)
         nll = -gaussian_log_prob(mu, jnp.log(sigma), delta)
         bce = optax.sigmoid_binary_cross_entropy(done_logit, target_done.astype(done_logit.dtype))
-        return masked_mean(nll, target.mask), masked_mean(bce, target.mask)
+        one_step = masked_mean(nll, target.mask), masked_mean(bce, target.mask)
+        if rollout is None:
+            return one_step
+        return (*one_step, self.rollout_nll(model, latent, target, mu, sigma, rollout))
+
+    def rollout_nll(
+        self,
+        model: CNPModel,
+        latent: jax.Array,
+        target: ContextBatch,
+        mu: jax.Array,
+        sigma: jax.Array,
+        rollout: RolloutBatch,
+    ) -> jax.Array:
+        """Mean NLL (standardised units) of the real observations of ``rollout [n, k - 1]`` over
+        its valid steps of valid targets -> ``[]`` (0 where none is valid).
+
+        From the standardised prediction ``mu, sigma [n, obs_dim]`` of ``target [n]``'s next
+        observation, the model is stepped along ``rollout.action``, each imagined observation
+        ``mean + rollout_noise * std * rollout.noise``; step ``i`` scores ``rollout.next_obs[:, i]``
+        under the prediction from the imagined observation before it. Components whose change
+        never varied (:meth:`_change_scale` 0) score only their predicted scale. The imagined
+        observation stays at the last valid step's once the episode has ended.
+        """
+        norm = model.normalizer
+        keep = norm.delta_std > STD_FLOOR
+
+        def step(carry, xs):
+            obs, mu, sigma = carry
+            action, next_obs, valid, noise = xs
+            imagined = self._step_obs(norm, obs, mu + self.cfg.rollout_noise * sigma * noise)
+            imagined = jnp.where(valid[:, None], imagined, obs)
+            mu, sigma, _ = self._standardised_prediction(model, latent, imagined, action)
+            delta = jnp.where(keep, self._standardised_delta(norm, imagined, next_obs), mu)
+            return (imagined, mu, sigma), -gaussian_log_prob(mu, jnp.log(sigma), delta)
+
+        steps = jax.tree_util.tree_map(lambda x: jnp.swapaxes(x, 0, 1), tuple(rollout))  # [k - 1, n, ...]
+        _, nll = jax.lax.scan(step, (target.obs, mu, sigma), steps)
+        return masked_mean(nll, steps[2] & target.mask[None])
 
     def losses(self, model: CNPModel, batch: CNPBatch) -> tuple[jax.Array, jax.Array]:
-        """Batch means of :meth:`task_losses` -> ``(nll, termination_bce)``."""
+        """Batch means of the one-step terms of :meth:`task_losses` -> ``(nll, termination_bce)``."""
         nll, bce = jax.vmap(lambda c, t, d: self.task_losses(model, c, t, d))(
             batch.context, batch.target, batch.target_done
         )
         return jnp.mean(nll), jnp.mean(bce)
 
     def loss(self, model: CNPModel, batch: CNPBatch) -> jax.Array:
-        """The training objective: NLL plus ``termination_weight`` times the cross-entropy."""
-        nll, bce = self.losses(model, batch)
-        return nll + self.cfg.termination_weight * bce
+        """The training objective: NLL plus ``termination_weight`` times the cross-entropy, plus
+        ``rollout_weight`` times the batch mean of :meth:`rollout_nll` where ``batch.rollout`` is
+        given and ``rollout_steps`` > 1."""
+        if batch.rollout is None or self.cfg.rollout_steps == 1:
+            nll, bce = self.losses(model, batch)
+            return nll + self.cfg.termination_weight * bce
+        nll, bce, multi = jax.vmap(lambda c, t, d, r: self.task_losses(model, c, t, d, r))(
+            batch.context, batch.target, batch.target_done, batch.rollout
+        )
+        return (
+            jnp.mean(nll)
+            + self.cfg.termination_weight * jnp.mean(bce)
+            + self.cfg.rollout_weight * jnp.mean(multi)
+        )
 
 
 class DeviceDataset(NamedTuple):
@@ -282,6 +373,22 @@ class DeviceDataset(NamedTuple):
     next_obs: jax.Array
     done: jax.Array  # [batches, M] bool
     n_valid: jax.Array  # [batches] int32
+    run_length: jax.Array  # [batches, M] int16: rows j, j + 1, ... of one episode from j (0: invalid)
+
+
+def run_lengths(obs: np.ndarray, next_obs: np.ndarray, mask: np.ndarray, done: np.ndarray) -> np.ndarray:
+    """How many rows of one episode start at each row of ``[batches, M, ...]`` arrays
+    -> ``[batches, M]`` int16 (capped at its largest value; 0 where not ``mask``).
+
+    Row ``j + 1`` continues row ``j``'s episode when both are valid, ``j`` did not end it and
+    ``next_obs[j] == obs[j + 1]``.
+    """
+    continues = mask[:, :-1] & mask[:, 1:] & ~done[:, :-1] & np.all(next_obs[:, :-1] == obs[:, 1:], axis=-1)
+    ends = np.concatenate([~continues, np.ones_like(mask[:, :1])], axis=1)
+    index = np.arange(mask.shape[1])
+    last = np.minimum.accumulate(np.where(ends, index, mask.shape[1])[:, ::-1], axis=1)[:, ::-1]
+    cap = np.iinfo(np.int16).max
+    return np.where(mask, np.minimum(last - index + 1, cap), 0).astype(np.int16)
 
 
 def to_device_dataset(
@@ -302,38 +409,64 @@ def to_device_dataset(
     n_valid = mask.sum(1).astype(np.int32)
     if np.any(n_valid == 0):
         raise ValueError("a task batch of the dataset holds no valid transition")
-    arrays = (take(obs), take(action), take(next_obs), take(done), n_valid)
+    obs, action, next_obs, done, mask = map(take, (obs, action, next_obs, done, mask))
+    arrays = (obs, action, next_obs, done, n_valid, run_lengths(obs, next_obs, mask, done))
     return DeviceDataset(*map(jnp.asarray, arrays))
 
 
 def sample_batch(key: jax.Array, data: DeviceDataset, cfg: CNPConfig) -> CNPBatch:
-    """Random task batches, each with a random number of context tuples and random targets."""
+    """Random task batches, each with a random number of context tuples and random targets, and
+    with ``cfg.rollout_steps`` > 1 the real steps after each target (:func:`rollout_batch`)."""
     fields = (data.obs, data.action, data.next_obs, data.done)
     gather = lambda rows, cols: tuple(x[rows[:, None], cols] for x in fields)
-    return sample_batch_with(key, gather, data.n_valid, data.obs.shape[0], cfg)
+    rollout = lambda k, rows, cols: rollout_batch(k, data, rows, cols, cfg)
+    return sample_batch_with(key, gather, data.n_valid, data.obs.shape[0], cfg, rollout)
 
 
-def sample_batch_with(key: jax.Array, gather, n_valid: jax.Array, n_rows: int, cfg: CNPConfig) -> CNPBatch:
+def rollout_batch(
+    key: jax.Array, data: DeviceDataset, rows: jax.Array, cols: jax.Array, cfg: CNPConfig
+) -> RolloutBatch:
+    """The ``cfg.rollout_steps - 1`` rows after each target row ``cols [B, n]`` of the task
+    batches ``rows [B]`` -> :class:`RolloutBatch` ``[B, n, rollout_steps - 1]``, valid while they
+    continue the target's episode (:attr:`DeviceDataset.run_length`); the noise is drawn from
+    ``key`` where ``cfg.rollout_noise`` > 0 (else zeros)."""
+    offsets = jnp.arange(1, cfg.rollout_steps)
+    at = jnp.minimum(cols[..., None] + offsets, data.obs.shape[1] - 1)  # [B, n, k - 1]
+    task = rows[:, None, None]
+    mask = offsets < data.run_length[rows[:, None], cols][..., None]
+    shape = (*at.shape, data.obs.shape[-1])
+    noise = jax.random.normal(key, shape) if cfg.rollout_noise > 0 else jnp.zeros(shape)
+    return RolloutBatch(data.action[task, at], data.next_obs[task, at], mask, noise)
+
+
+def sample_batch_with(
+    key: jax.Array, gather, n_valid: jax.Array, n_rows: int, cfg: CNPConfig, rollout=None
+) -> CNPBatch:
     """:func:`sample_batch`'s random draws with the gather left to
     ``gather(rows [B], cols [B, n]) -> (obs, action, next_obs, done)``, each ``[B, n, ...]``
-    (``done`` bool)."""
+    (``done`` bool), and with ``cfg.rollout_steps`` > 1 to
+    ``rollout(key, rows, target_cols) -> RolloutBatch`` (``ValueError`` where it is not given)."""
     batch_key, ctx_key, tgt_key, size_key = jax.random.split(key, 4)
     rows = jax.random.randint(batch_key, (cfg.batch_tasks,), 0, n_rows)
     row_valid = n_valid[rows]
 
-    def draw(k, count):
+    def columns(k, count):
         u = jax.random.uniform(k, (cfg.batch_tasks, count))
-        cols = jnp.minimum((u * row_valid[:, None]).astype(jnp.int32), row_valid[:, None] - 1)
-        return gather(rows, cols)
+        return jnp.minimum((u * row_valid[:, None]).astype(jnp.int32), row_valid[:, None] - 1)
 
     n_context = jax.random.randint(size_key, (cfg.batch_tasks, 1), cfg.min_context, cfg.max_context + 1)
     context_mask = jnp.arange(cfg.max_context)[None, :] < n_context
-    context_obs, context_action, context_next_obs, _ = draw(ctx_key, cfg.max_context)
+    context_obs, context_action, context_next_obs, _ = gather(rows, columns(ctx_key, cfg.max_context))
     context = ContextBatch(context_obs, context_action, context_next_obs, context_mask)
-    target_obs, target_action, target_next_obs, target_done = draw(tgt_key, cfg.n_targets)
+    target_cols = columns(tgt_key, cfg.n_targets)
+    target_obs, target_action, target_next_obs, target_done = gather(rows, target_cols)
     target_mask = jnp.ones((cfg.batch_tasks, cfg.n_targets), bool)
     target = ContextBatch(target_obs, target_action, target_next_obs, target_mask)
-    return CNPBatch(context, target, target_done)
+    if cfg.rollout_steps == 1:
+        return CNPBatch(context, target, target_done)
+    if rollout is None:
+        raise ValueError(f"cnp.rollout_steps={cfg.rollout_steps} needs the rows after each target")
+    return CNPBatch(context, target, target_done, rollout(jax.random.fold_in(key, 4), rows, target_cols))
 
 
 def make_cnp_optimizer(cfg: CNPConfig) -> optax.GradientTransformation:

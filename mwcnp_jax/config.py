@@ -121,6 +121,10 @@ class ExperimentConfig(Generic[EnvT]):
                 f"cnp.max_context={self.cnp.max_context} exceeds the {batch_size} transitions "
                 "logged per task batch"
             )
+        if self.cnp.rollout_steps > self.env.horizon:
+            raise ConfigError(
+                f"cnp.rollout_steps={self.cnp.rollout_steps} exceeds the horizon {self.env.horizon}"
+            )
         for setting in self.spec.settings:
             n = setting.n_context_transitions
             if n is not None and not 0 < n <= self.env.horizon:
