@@ -30,6 +30,7 @@ def test_config_record_leaves_out_where_it_writes_and_the_spec():
         ({"seeds": 0}, "seeds must be positive"),
         ({"meta_chunk_iterations": 7}, "not a multiple of meta_chunk_iterations"),
         ({"cnp": dataclasses.replace(point.PAPER.cnp, max_context=10**4)}, "exceeds the 500 transitions"),
+        ({"cnp": dataclasses.replace(point.PAPER.cnp, rollout_steps=11)}, "exceeds the horizon 10"),
     ],
 )
 def test_config_is_validated_when_made(change, message):
