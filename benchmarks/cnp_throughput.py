@@ -32,6 +32,7 @@ variants (same parameters, same batches, the same guarded Adam update, ``CNPTrai
 from __future__ import annotations
 
 import dataclasses
+from typing import Literal
 
 import jax
 import jax.numpy as jnp
@@ -71,7 +72,7 @@ def synthetic(obs_dim: int, act_dim: int, n_batches: int = 512, per_batch: int =
     return fit_normalizer(obs, action, next_obs, mask), to_device_dataset(obs, action, next_obs, mask)
 
 
-def cnp_config(batch_tasks: int, compute_dtype: str = "float32") -> CNPConfig:
+def cnp_config(batch_tasks: int, compute_dtype: Literal["float32", "bfloat16"] = "float32") -> CNPConfig:
     return CNPConfig(
         batch_tasks=batch_tasks,
         min_context=N_CONTEXT,
@@ -157,7 +158,9 @@ def fused_encoder_loss(
     )
     (enc,) = _mlps(model.net["encoder"])
     latent = fused_latent(enc, x, ctx.mask, dtype, tasks_per_program, interpret)
-    return GivenLatentCNP(cnp.obs_dim, cnp.act_dim, cnp.cfg).loss(model, batch._replace(context=latent))
+    # the context slot carries the latents, which GivenLatentCNP.latent passes through
+    given = batch._replace(context=latent)  # type: ignore[arg-type]
+    return GivenLatentCNP(cnp.obs_dim, cnp.act_dim, cnp.cfg).loss(model, given)
 
 
 def packed_sample_batch(key, packed, n_valid, n_rows, cfg: CNPConfig, obs_dim: int, act_dim: int):
@@ -378,7 +381,7 @@ def run(quick: bool = False, out=common.DEFAULT_OUT) -> dict:
         "n_context": N_CONTEXT,
         "n_targets": N_TARGET,
         "cnp_config": dataclasses.asdict(CNPConfig()),
-        "default_matmul_precision": str(jax.config.jax_default_matmul_precision),
+        "default_matmul_precision": str(jax.config.values["jax_default_matmul_precision"]),
         "sweep": [],
     }
     rows = []

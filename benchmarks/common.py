@@ -10,13 +10,16 @@ import statistics
 import time
 from collections.abc import Callable
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import jax
 
 from experiments.cli import entry_point
 from mwcnp_jax import provenance
 from mwcnp_jax.provenance import command
+
+WalkerBackend = Literal["auto", "mjx", "mujoco", "warp"]
+"""The values of ``WalkerEnv.backend``."""
 
 DEFAULT_OUT = Path(__file__).resolve().parents[1] / "runs" / "benchmarks"
 """Where the JSON records go without ``--out``: ``runs/benchmarks/``, git-ignored (the committed

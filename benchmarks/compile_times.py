@@ -86,8 +86,8 @@ def measure(name: str, quick: bool, repeats: int) -> dict:
 
 def run(quick: bool = False, out=common.DEFAULT_OUT, repeats: int | None = None) -> dict:
     repeats = repeats or (1 if quick else 2)
-    original = jax.config.jax_default_prng_impl
-    cache_on = jax.config.jax_enable_compilation_cache
+    original = jax.config.values["jax_default_prng_impl"]
+    cache_on = jax.config.values["jax_enable_compilation_cache"]
     jax.config.update("jax_enable_compilation_cache", False)  # a persistent cache would serve the compiles
     results, rows = [], []
     try:

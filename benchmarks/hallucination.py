@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import dataclasses
 import time
+from typing import ClassVar
 
 import jax
 import jax.numpy as jnp
@@ -33,9 +34,9 @@ from mwcnp_jax.rollout import imagined_rollout
 class WalkerDims(Environment):
     """The Walker's dimensions and observation-level reward/termination rules, no physics."""
 
-    name: str = "walker_dims"
-    obs_dim: int = 17
-    act_dim: int = 6
+    name: ClassVar[str] = "walker_dims"
+    obs_dim: ClassVar[int] = 17
+    act_dim: ClassVar[int] = 6
     horizon: int = 1000
 
     n_tasks = 2  # one target task, one left for meta-training (validate)

@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import dataclasses
 import time
+from typing import Any
 
 import jax
 import numpy as np
@@ -106,7 +107,7 @@ def numpy_envs(env, terminate: bool = True):
     params = env.task_params(env.train_task_ids)
     if env.name == "point":
         phis = np.asarray(params.phi)
-        return lambda task, rng: NumpyPointEnv(phis[task])
+        return lambda task, rng: NumpyPointEnv(float(phis[task]))
     biases = np.asarray(params.bias)
     return lambda task, rng: NumpyCartpoleEnv(float(biases[task]), rng, terminate)
 
@@ -133,8 +134,8 @@ def sample_task(envs: list[NumpyPointEnv], act, rng, horizon: int) -> Transition
     n = len(envs)
     state = np.stack([env.reset() for env in envs])
     states = [[state[i]] for i in range(n)]
-    actions = [[] for _ in range(n)]
-    rewards = [[] for _ in range(n)]
+    actions: list[list[np.ndarray]] = [[] for _ in range(n)]
+    rewards: list[list[float]] = [[] for _ in range(n)]
     alive = np.ones(n, bool)
     mask = np.zeros((n, horizon), bool)
     dones = np.zeros((n, horizon), bool)
@@ -158,14 +159,17 @@ def sample_task(envs: list[NumpyPointEnv], act, rng, horizon: int) -> Transition
     pad = lambda rows, width, fill: np.asarray([r + [fill] * (width - len(r)) for r in rows], np.float32)
     obs = pad(states, horizon + 1, np.zeros_like(state[0]))  # [n, T + 1, d]
     time = np.broadcast_to(np.arange(horizon, dtype=np.int32), (n, horizon))
-    return Transition(
-        obs[:, :-1],
-        pad(actions, horizon, np.zeros(act_dim, np.float32)),
-        pad(rewards, horizon, 0.0),
-        obs[:, 1:],
-        dones,
-        mask,
-        time,
+    # numpy arrays in the fields typed jax.Array: the jitted update takes either
+    return Transition._make(
+        (
+            obs[:, :-1],
+            pad(actions, horizon, np.zeros(act_dim, np.float32)),
+            pad(rewards, horizon, 0.0),
+            obs[:, 1:],
+            dones,
+            mask,
+            time,
+        )
     )
 
 
@@ -288,7 +292,7 @@ def run(quick: bool = False, out=common.DEFAULT_OUT) -> dict:
         "sequential_reference": ref_t,
         "speedup": ratio,
     }
-    rows = [
+    rows: list[list[Any]] = [
         [
             "MetaTrainer.step (jit)",
             common.fmt_s(jax_t["median_s"]),
@@ -348,7 +352,7 @@ def run(quick: bool = False, out=common.DEFAULT_OUT) -> dict:
     n = counts[-1]
     cfg_all = dataclasses.replace(base_cfg, tasks_per_iteration=n)
     cfg_small = dataclasses.replace(cfg_all, log_rollouts_per_phase=2)
-    variants = []
+    variants: list[dict[str, Any]] = []
     once_a = jax_step_timer(env, cfg_all, host_log=False)
     once_b = jax_step_timer(env, cfg_all, host_log=True)
     once_c = jax_step_timer(env, cfg_small, host_log=False)

@@ -37,15 +37,15 @@ ROOT = Path(__file__).resolve().parents[1]
 # -- the pytest plugin (loaded in the pytest subprocess with ``-p benchmarks.suite_compiles``) --
 
 _current = {"test": "collection"}
-_seconds: dict[str, collections.Counter] = collections.defaultdict(collections.Counter)
-_compiles: collections.Counter = collections.Counter()
+_seconds: dict[str, dict[str, float]] = collections.defaultdict(lambda: collections.defaultdict(float))
+_compiles: collections.Counter[str] = collections.Counter()
 _wall: dict[str, float] = {}
 
 
-def _on_duration(event: str, duration: float, **_) -> None:
+def _on_duration(event: str, duration_secs: float, **_: str | int) -> None:
     phase = COMPILE_EVENTS.get(event)
     if phase is not None:
-        _seconds[_current["test"]][phase] += duration
+        _seconds[_current["test"]][phase] += duration_secs
         _compiles[_current["test"]] += phase == "compile"
 
 

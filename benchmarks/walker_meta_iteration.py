@@ -26,7 +26,12 @@ from mwcnp_jax.norml import MetaTrainer
 
 
 def _iteration(
-    horizon: int, n_seeds: int, tasks: int, rollouts: int, repeats: int, backend: str = "auto"
+    horizon: int,
+    n_seeds: int,
+    tasks: int,
+    rollouts: int,
+    repeats: int,
+    backend: common.WalkerBackend = "auto",
 ) -> dict:
     preset = PRESETS["paper"]
     env = dataclasses.replace(preset.env, horizon=horizon, backend=backend)
@@ -42,7 +47,7 @@ def _iteration(
 def run(
     quick: bool = False,
     out=common.DEFAULT_OUT,
-    backend: str = "auto",
+    backend: common.WalkerBackend = "auto",
     horizons: tuple[int, ...] | None = None,
     seed_counts: tuple[int, ...] = (1, 3),
     tag: str | None = None,

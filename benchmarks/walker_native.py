@@ -39,7 +39,7 @@ import json
 import os
 import time
 from collections.abc import Callable
-from typing import NamedTuple
+from typing import NamedTuple, cast
 
 import jax
 import jax.numpy as jnp
@@ -51,6 +51,7 @@ from benchmarks import common
 from benchmarks.walker_throughput import MUJOCO_PACKAGES
 from mwcnp_jax.envs.walker import WalkerEnv
 from mwcnp_jax.envs.walker import native as walker_native
+from mwcnp_jax.envs.walker.native import NativeEngine, NativeWalker
 from mwcnp_jax.io import atomic_write_json
 
 TASK_COUNTS = (100, 1000)
@@ -119,7 +120,12 @@ def row(
     }
 
 
-def env_call(backend: str, n_tasks: int, steps: int, distinct: int | None = None):
+def native_host() -> NativeWalker:
+    """The host engine of a ``WalkerEnv(backend="mujoco")``."""
+    return cast(NativeEngine, WalkerEnv(backend="mujoco").engine).host
+
+
+def env_call(backend: common.WalkerBackend, n_tasks: int, steps: int, distinct: int | None = None):
     """The jitted env (``make_run``) of ``backend`` on the workload, blocked on."""
     env = WalkerEnv(backend=backend)
     params, state, actions = workload(n_tasks, steps, distinct)
@@ -141,7 +147,7 @@ class BareInputs(NamedTuple):
 def bare_inputs(n_tasks: int, steps: int, distinct: int | None = None) -> BareInputs:
     """The native backend's own models for the tasks, and the workload as rollout arrays."""
     env = WalkerEnv(backend="mujoco")
-    engine = env.engine.host
+    engine = cast(NativeEngine, env.engine).host
     params, state, actions = workload(n_tasks, steps, distinct)
     flat = np.concatenate(
         [np.asarray(getattr(params, f), np.float32).reshape(n_tasks, -1) for f in walker_native.PARAM_FIELDS],
@@ -211,7 +217,9 @@ def interleaved(calls: dict, repeats: int, after: Callable | None = None):
     -> ``(first_call_s, wall_s, cpu_s)``, dicts by name; ``after(name, output, wall_s)`` sees every
     timed call. CPU time is this process's (all its threads).
     """
-    first, times, cpu = {}, {name: [] for name in calls}, {name: [] for name in calls}
+    first: dict[str, float] = {}
+    times: dict[str, list[float]] = {name: [] for name in calls}
+    cpu: dict[str, list[float]] = {name: [] for name in calls}
     for name, call in calls.items():
         start = time.perf_counter()
         call()
@@ -230,7 +238,7 @@ def interleaved(calls: dict, repeats: int, after: Callable | None = None):
 def measure(n_tasks: int, steps: int, repeats: int, pool, distinct: int | None = None) -> list[dict]:
     """All engines at one task count, timed in interleaved rounds (the host may be shared)."""
     bare = bare_inputs(n_tasks, steps, distinct)
-    engine = WalkerEnv(backend="mujoco").engine.host
+    engine = native_host()
     native, host_seconds = env_call("mujoco", n_tasks, steps, distinct), [0.0]
 
     def native_env():  # the host callback's time inside the call

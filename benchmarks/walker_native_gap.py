@@ -30,6 +30,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+from typing import Any
 
 import numpy as np
 from mujoco import rollout as mj_rollout
@@ -41,6 +42,7 @@ from benchmarks.walker_native import (
     bare_inputs,
     env_call,
     interleaved,
+    native_host,
     record_head,
     workload,
 )
@@ -54,12 +56,12 @@ STEPS = 25
 def variants(pool, n: int, distinct: int | None) -> tuple[dict, int]:
     """Builders of every variant's call, by name (built only when selected), and the number of models."""
     bare = bare_inputs(n, STEPS, distinct)
-    fast = {"skip_checks": True, "preallocate": True}
-    per_step = {"nstep": WalkerEnv.frame_skip, **fast}
+    fast: dict[str, Any] = {"skip_checks": True, "preallocate": True}
+    per_step: dict[str, Any] = {"nstep": WalkerEnv.frame_skip, **fast}
     one_model = [bare.models[0]] * n
 
     def step_batch_python():
-        host = WalkerEnv(backend="mujoco").engine.host
+        host = native_host()
         params, state, actions = workload(n, STEPS, distinct)
         p = [np.asarray(getattr(params, f), np.float32) for f in PARAM_FIELDS]
         qpos0, qvel0 = np.asarray(state.qpos), np.asarray(state.qvel)

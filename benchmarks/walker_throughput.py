@@ -26,6 +26,7 @@ import copy
 import json
 import os
 import time
+from typing import Any, Literal, TypedDict
 
 import jax
 import jax.numpy as jnp
@@ -37,7 +38,16 @@ from benchmarks import common
 from mwcnp_jax.envs.walker import WalkerEnv, load_mj_model
 from mwcnp_jax.io import atomic_write_json
 
-SETTINGS = {
+
+class Solver(TypedDict):
+    """MJX solver settings: ``WalkerEnv`` fields."""
+
+    iterations: int
+    ls_iterations: int
+    eulerdamp: bool
+
+
+SETTINGS: dict[str, Solver] = {
     "fast": dict(iterations=2, ls_iterations=4, eulerdamp=False),
     "brax_default": dict(iterations=4, ls_iterations=50, eulerdamp=True),
     "it4_ls4_eulerdamp": dict(iterations=4, ls_iterations=4, eulerdamp=True),
@@ -73,7 +83,7 @@ def make_rollout(env: WalkerEnv, steps: int):
 
 def timed_row(
     engine: str, setting: str, n_tasks: int, steps: int, frame_skip: int, call, repeats: int
-) -> tuple[dict, object]:
+) -> tuple[dict, Any]:
     """Time ``call()`` (best of ``repeats`` after a first, compiling call) -> (the row fields both
     engines share, the first call's result)."""
     start = time.perf_counter()
@@ -96,7 +106,9 @@ def timed_row(
     return row, first
 
 
-def time_mjx(setting: str, n_tasks: int, steps: int, repeats: int, backend: str = "mjx") -> dict:
+def time_mjx(
+    setting: str, n_tasks: int, steps: int, repeats: int, backend: Literal["mjx", "warp"] = "mjx"
+) -> dict:
     env = WalkerEnv(backend=backend, **SETTINGS[setting], warp_max_worlds=max(n_tasks, 1))
     params = jax.jit(env.task_params)(jnp.arange(n_tasks))
     keys = jax.random.split(jax.random.PRNGKey(0), n_tasks)
@@ -127,7 +139,7 @@ def time_native(n_tasks: int, steps: int, repeats: int, setting: str) -> dict:
         model.geom_friction[:] *= params.geom_friction[i]
         model.dof_damping[:] *= params.dof_damping[i]
         models.append(model)
-    nthread = os.cpu_count()
+    nthread = os.cpu_count() or 1
     datas = [mujoco.MjData(models[0]) for _ in range(nthread)]
     spec = mujoco.mjtState.mjSTATE_FULLPHYSICS
     initial = np.zeros((n_tasks, mujoco.mj_stateSize(models[0], spec)))

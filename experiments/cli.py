@@ -20,7 +20,7 @@ import shlex
 import sys
 from collections.abc import Callable, Sequence
 from pathlib import Path
-from typing import Annotated, Literal
+from typing import Annotated, Any, Literal, NoReturn, ParamSpec, Protocol, TypeVar
 
 import tyro
 
@@ -122,9 +122,13 @@ def _preset_and_config(presets: dict[str, ExperimentConfig], chosen: str, defaul
 
     default = presets[chosen]
     preset_help = f"The config whose values the flags below default to (without --preset: {default_preset})."
+    # types built at run time (the presets' names, the environment's class), read by tyro; mypy
+    # checks a subscript of a type as a static type, which these are not
+    names: Any = Literal[tuple(presets)]  # type: ignore[misc]
+    config_type: Any = ExperimentConfig[type(default.env)]  # type: ignore[misc]
     preset_and_config.__annotations__ = {
-        "preset": Annotated[Literal[tuple(presets)], tyro.conf.arg(help=preset_help)],
-        "cfg": Annotated[ExperimentConfig[type(default.env)], tyro.conf.arg(name="")],
+        "preset": Annotated[names, tyro.conf.arg(help=preset_help)],
+        "cfg": Annotated[config_type, tyro.conf.arg(name="")],
         "return": ExperimentConfig,
     }
     preset_and_config.__defaults__ = (chosen, default)
@@ -142,7 +146,7 @@ def _first_error_line(tyro_message: str) -> str:
         lines.pop(0)
     if not lines:
         return "invalid command line"
-    title, body = lines[0].strip("─- "), []
+    title, body = lines[0].strip("─- "), list[str]()
     for line in lines[1:]:
         if is_rule(line) and body:
             break
@@ -152,7 +156,7 @@ def _first_error_line(tyro_message: str) -> str:
     return message if message.startswith(title) or not title else f"{title}: {message}" if message else title
 
 
-def fail(message: str, status: int = 1):
+def fail(message: str, status: int = 1) -> NoReturn:
     """Print ``error: message`` as the last line on stderr and exit with ``status``."""
     close_progress_bars()
     print(f"error: {message}", file=sys.stderr, flush=True)
@@ -178,7 +182,7 @@ def default_prng(impl: str):
     """
     import jax
 
-    previous_impl = jax.config.jax_default_prng_impl
+    previous_impl = jax.config.values["jax_default_prng_impl"]
     jax.config.update("jax_default_prng_impl", impl)
     try:
         yield
@@ -225,11 +229,16 @@ def one_line(message: str) -> str:
     return " ".join(line.strip() for line in message.splitlines() if line.strip())
 
 
-def entry_point(main: Callable[..., object]) -> Callable[..., object]:
-    """``main`` (a tool's command-line entry point) run inside :func:`boundary`."""
+_P = ParamSpec("_P")
+_R = TypeVar("_R")
+
+
+def entry_point(main: Callable[_P, _R]) -> Callable[_P, _R | None]:
+    """``main`` (a tool's command-line entry point) run inside :func:`boundary`; the wrapped
+    function returns ``main``'s value, or None where the boundary ended a stopped run."""
 
     @functools.wraps(main)
-    def guarded(*args, **kwargs):
+    def guarded(*args: _P.args, **kwargs: _P.kwargs) -> _R | None:
         with boundary():
             return main(*args, **kwargs)
         return None  # not reached: the boundary ends every failure with an exit
@@ -245,9 +254,13 @@ def run_main(cfg, run: Callable[[], object]) -> None:
         run()
 
 
-def experiment_main(
-    presets: dict[str, ExperimentConfig], prog: str
-) -> Callable[[Sequence[str] | None], None]:
+class ExperimentMain(Protocol):
+    """An experiment's command-line entry point: ``main(argv=None)``."""
+
+    def __call__(self, argv: Sequence[str] | None = None) -> None: ...
+
+
+def experiment_main(presets: dict[str, ExperimentConfig], prog: str) -> ExperimentMain:
     """The command-line entry point of an experiment: ``main(argv)`` parses ``argv`` (default
     ``sys.argv[1:]``) against ``presets`` and runs the chosen config."""
 

@@ -163,7 +163,8 @@ def main(argv: Sequence[str] | None = None) -> None:
         parser.error(f"--jobs must be positive, got {args.jobs}")
     args.out.mkdir(parents=True, exist_ok=True)
     env = dict(os.environ, XLA_PYTHON_CLIENT_MEM_FRACTION=f"{0.9 / args.jobs:.3f}")
-    pending, running, failed = list(args.only), [], []
+    pending, failed = list(args.only), list[str]()
+    running: list[tuple[str, subprocess.Popen]] = []
     while pending or running:
         while pending and len(running) < args.jobs:
             name = pending.pop(0)
