@@ -7,4 +7,11 @@ timings) to ``--out`` (default ``runs/benchmarks/``, git-ignored; the committed 
 measured tables.
 """
 
-BENCHMARKS = ("meta_iteration", "cnp_throughput", "hallucination", "compile_times", "seeds")
+BENCHMARKS = (
+    "meta_iteration",
+    "cnp_throughput",
+    "hallucination",
+    "compile_times",
+    "seeds",
+    "outer_update",
+)

@@ -3,6 +3,8 @@ suite in the slow step; records go to ``--out`` or, without it, to a git-ignored
 
 from __future__ import annotations
 
+import importlib
+import inspect
 import json
 import shutil
 import subprocess
@@ -31,6 +33,13 @@ def test_the_quick_hallucination_benchmark_runs_and_writes_its_record(tmp_path):
     assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-3000:]
     record = json.loads((tmp_path / "hallucination_quick_cpu.json").read_text())
     assert record["quick"] and {r["env"] for r in record["cases"]} == {"point", "walker_dims"}
+
+
+def test_every_registered_benchmark_is_a_module_whose_run_takes_quick_and_out():
+    assert len(set(BENCHMARKS)) == len(BENCHMARKS)
+    for name in BENCHMARKS:
+        run = importlib.import_module(f"benchmarks.{name}").run
+        assert list(inspect.signature(run).parameters)[:2] == ["quick", "out"], name
 
 
 @pytest.mark.slow
