@@ -102,16 +102,12 @@ def test_version_has_one_source():
     assert mwcnp_jax.__version__.count(".") == 2
 
 
-def test_importing_the_walker_prints_nothing():
-    """MJX's notice about a missing warp-lang does not reach a user's console."""
+def test_importing_the_walker_prints_nothing_and_leaves_brax_out():
+    """MJX's notice about a missing warp-lang does not reach a user's console, and the library
+    and its Walker import brax only where the brax face is asked for."""
     import subprocess
 
-    out = subprocess.run(
-        [sys.executable, "-c", "import mwcnp_jax.envs.walker.env"],
-        capture_output=True,
-        text=True,
-        check=True,
-        cwd=ROOT,
-        timeout=120,
-    )
+    code = "import sys, mwcnp_jax, mwcnp_jax.envs.walker.env; sys.exit('brax' in sys.modules)"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT, timeout=120)
+    assert out.returncode == 0, "importing the Walker imported brax" if out.returncode == 1 else out.stderr
     assert out.stdout == ""

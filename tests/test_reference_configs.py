@@ -52,17 +52,20 @@ def test_every_reference_config_is_the_algorithm_its_name_says():
 def one_task(point_env):
     """A point-task batch ``[R, T]`` of a fresh policy, and meta params with a non-zero offset."""
     cfg = REFERENCE_CONFIGS["point_norml"]
-    params = MetaTrainer(point_env, cfg).init(jax.random.PRNGKey(0)).params
+    params = jax.jit(MetaTrainer(point_env, cfg).init)(jax.random.PRNGKey(0)).params
     params = params.replace(offset=tree_map(lambda x: jnp.full_like(x, 0.01), params.offset))
     nets = make_networks(point_env, cfg)
-    task = point_env.task_params(jnp.array([1234]))
-    batch = batched_real_rollouts(point_env, task, nets.act_fn, params.policy, jax.random.PRNGKey(1), 6)
+    rollouts = jax.jit(
+        lambda task, policy, key: batched_real_rollouts(point_env, task, nets.act_fn, policy, key, 6)
+    )
+    batch = rollouts(point_env.task_params(jnp.array([1234])), params.policy, jax.random.PRNGKey(1))
     return params, tree_map(lambda x: x[0], batch)
 
 
 def _adapt(env, name, params, batch, **changes):
     cfg = dataclasses.replace(REFERENCE_CONFIGS[name], **changes)
-    return inner_update(make_networks(env, cfg), cfg, params, batch, env.horizon), cfg
+    nets = make_networks(env, cfg)
+    return jax.jit(lambda p, b: inner_update(nets, cfg, p, b, env.horizon))(params, batch), cfg
 
 
 def test_dr_takes_no_inner_step(point_env, one_task):
@@ -160,7 +163,7 @@ def test_unknown_norml_config_is_one_line_usage_error(capsys, presets, name, mes
 
 def test_imagined_rollouts_as_long_as_the_real_data(point_env):
     cfg = REFERENCE_CONFIGS["point_norml"]
-    params = MetaTrainer(point_env, cfg).init(jax.random.PRNGKey(0)).params
+    params = jax.jit(MetaTrainer(point_env, cfg).init)(jax.random.PRNGKey(0)).params
     cnp = CNP(2, 2, CNPConfig(encoder_hidden=(8,), latent_dim=4, decoder_hidden=(8,)))
     model = cnp.init(jax.random.PRNGKey(0), Normalizer.identity(2, 2))
     task = tree_map(lambda x: x[0], point_env.task_params(jnp.array([500])))
@@ -169,7 +172,7 @@ def test_imagined_rollouts_as_long_as_the_real_data(point_env):
         evaluator = Evaluator(
             point_env, cfg, cnp, EvalConfig(n_adaptation_rollouts=6, imagination_length=length)
         )
-        _, one_real, rollouts, _ = evaluator.adaptation_rollouts(
+        _, one_real, rollouts, _ = jax.jit(evaluator.adaptation_rollouts, static_argnums=4)(
             params, model, task, jax.random.PRNGKey(2), 3
         )
         assert int(one_real.mask.sum()) == 3

@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 from subprocess_env import subprocess_env
 
+from experiments import render
 from experiments.render import observed_qpos
 
 ROOT = Path(__file__).parents[1]
@@ -77,16 +78,10 @@ def test_offscreen_frames_of_three_rollouts_become_a_gif(tmp_path):
     assert float(lines["STILL"]) == 0.0  # the one-position panel does not
 
 
-def test_render_refuses_a_folder_without_a_finished_run(tmp_path):
-    env = subprocess_env()
-    result = subprocess.run(
-        [sys.executable, "-m", "experiments.render", str(tmp_path / "none")],
-        cwd=ROOT,
-        env=env,
-        capture_output=True,
-        text=True,
-        timeout=300,
-    )
-    assert result.returncode == 1
-    lines = result.stderr.strip().splitlines()
-    assert lines[-1].startswith("error: ") and "Traceback" not in result.stderr
+def test_render_refuses_a_folder_without_a_finished_run(tmp_path, capsys):
+    with pytest.raises(SystemExit) as stop:
+        render.main([str(tmp_path / "none")])
+    err = capsys.readouterr().err
+    assert stop.value.code == 1
+    assert err.strip().splitlines()[-1].startswith("error: ") and "Traceback" not in err
+    assert not (tmp_path / "none").exists()

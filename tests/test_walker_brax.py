@@ -141,14 +141,6 @@ def test_readme_brax_example(capsys):
     assert capsys.readouterr().out.strip() == "(4, 17)"
 
 
-def test_import_mwcnp_jax_does_not_import_brax():
-    import subprocess
-    import sys
-
-    code = "import sys, mwcnp_jax, mwcnp_jax.envs.walker; assert 'brax' not in sys.modules, 'brax imported'"
-    subprocess.run([sys.executable, "-c", code], check=True)
-
-
 def test_randomization_fn_batches():
     env = BraxWalker()
     randomize = walker_randomization_fn(env, [5, 9])
