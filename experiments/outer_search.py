@@ -27,6 +27,7 @@ from typing import IO
 import numpy as np
 
 from experiments.cli import entry_point
+from experiments.learning_curves import read_rows
 
 SCALES: dict[str, tuple[str, ...]] = {
     "point": ("--preset", "paper", "--cnp.n-steps", "1000", "--cnp.steps-per-chunk", "500"),
@@ -96,12 +97,6 @@ CANDIDATES: dict[str, dict[str, tuple[str, ...]]] = {
 }
 
 
-def meta_train_rows(run: Path) -> list[dict]:
-    """The per-iteration rows ``{iteration, seed, ...}`` of a run's ``logs/meta_train.jsonl``."""
-    lines = (run / "logs" / "meta_train.jsonl").read_text().splitlines()
-    return [row for row in map(json.loads, lines) if "iteration" in row]
-
-
 def learning_curve_end(rows: list[dict], metric: str = "post_update_return") -> dict[str, dict]:
     """Per training seed: the mean of ``metric`` over the last tenth of the logged iterations and
     its least-squares slope over the last fifth, times that fifth's length (the rise over it)."""
@@ -133,7 +128,7 @@ def summarise(out: Path, names: Sequence[str], flags: dict[str, tuple[str, ...]]
             continue
         record[name] = {
             "flags": list(flags[name]),
-            "meta_train_end": learning_curve_end(meta_train_rows(run)),
+            "meta_train_end": learning_curve_end(read_rows(run)[0]),
             "methods": method_means(run),
         }
     return record

@@ -21,7 +21,7 @@ def _write_run(folder, returns_per_seed, chunk_iterations=2, real_steps=40):
 
 def test_the_curve_end_flags_a_return_still_rising(tmp_path):
     _write_run(tmp_path, [[float(i) for i in range(50)], [10.0] * 50])
-    ends = outer_search.learning_curve_end(outer_search.meta_train_rows(tmp_path))
+    ends = outer_search.learning_curve_end(learning_curves.read_rows(tmp_path)[0])
     assert ends["0"]["rising"] and ends["0"]["end"] == pytest.approx(47.0)
     assert not ends["1"]["rising"] and ends["1"]["rise_last_fifth"] == pytest.approx(0.0, abs=1e-9)
 
