@@ -38,6 +38,13 @@ PAPER = ExperimentConfig(
 
 PRESETS = {
     "paper": PAPER,
+    # The stronger outer update chosen by `python -m experiments.outer_search point`: 3 clipped
+    # epochs a meta-iteration at a third of the reference's outer rate, still decayed to 0.
+    "tuned": dataclasses.replace(
+        PAPER,
+        out=Path("runs/point_tuned"),
+        norml=dataclasses.replace(REFERENCE_CONFIGS["point_norml"], outer_epochs=3, outer_lr=2e-3),
+    ),
     "quick": dataclasses.replace(
         PAPER,
         out=Path("runs/point_quick"),
