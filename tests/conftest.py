@@ -1,4 +1,5 @@
-"""Shared fixtures: tiny configs, and compiled functions built once per test session.
+"""Shared fixtures: tiny configs, compiled functions built once per test session, and the one
+tiny finished point run (``point_run``, :mod:`shared_run`) built once per test run.
 
 Compiled programs are also kept on disk (JAX's persistent compilation cache, in
 ``.pytest_cache/jax_compilation_cache`` unless ``JAX_COMPILATION_CACHE_DIR`` names another
@@ -10,6 +11,7 @@ from __future__ import annotations
 
 import dataclasses
 import os
+import tempfile
 from pathlib import Path
 
 # Before jax is imported, so that this process and every subprocess a test starts use the cache.
@@ -26,6 +28,7 @@ if "xla_backend_optimization_level" not in os.environ.get("XLA_FLAGS", ""):
 
 import jax  # noqa: E402
 import pytest  # noqa: E402
+import shared_run  # noqa: E402
 
 from mwcnp_jax.envs.point import PointEnv  # noqa: E402
 from mwcnp_jax.norml import REFERENCE_CONFIGS, MetaTrainer  # noqa: E402
@@ -54,3 +57,21 @@ def trained_state(point_trainer):
     run = jax.jit(point_trainer.run, static_argnums=2)
     state = point_trainer.init(jax.random.PRNGKey(0))
     return run(state, jax.random.PRNGKey(1), 20)
+
+
+def _shared_folder(config) -> Path:
+    """A folder of this test run that every pytest-xdist worker of it names alike."""
+    uid = config.workerinput["testrunuid"] if hasattr(config, "workerinput") else f"main-{os.getpid()}"
+    return Path(tempfile.gettempdir()) / f"mwcnp-tests-{uid}" / "shared_point_run"
+
+
+def pytest_collection_finish(session):
+    """Start building the shared finished run as soon as it is known to be needed."""
+    if any("point_run" in getattr(item, "fixturenames", ()) for item in session.items):
+        shared_run.start(_shared_folder(session.config))
+
+
+@pytest.fixture(scope="session")
+def point_run(request) -> Path:
+    """The tiny finished point run of :mod:`shared_run`, built once for all workers; read-only."""
+    return shared_run.wait(_shared_folder(request.config))

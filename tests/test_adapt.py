@@ -120,7 +120,7 @@ def inner_step(cfg: NormlConfig):
     return jax.jit(lambda batch: inner_update(make_networks(ENV, cfg), cfg, params, batch, ENV.horizon))
 
 
-@pytest.mark.parametrize("n_context", [None, 2])
+@pytest.mark.parametrize("n_context", [None, pytest.param(2, marks=pytest.mark.slow)])
 def test_each_method_adapts_from_its_own_data(n_context):
     cfg, params, got, (real, one_real, imagined, _) = adapted(n_context)
     step = inner_step(cfg)
@@ -212,6 +212,7 @@ def test_task_batches_cover_every_target_once():
     assert listed(10, 3, 4) == (4, [[0, 1, 2], [3, 4, 5], [6, 7, 8], [9]])
 
 
+@pytest.mark.slow
 def test_evaluation_in_batches_of_target_tasks_matches_one_call():
     """With threefry keys, evaluating the targets in padded batches draws what one call draws."""
     whole, batched = staged_evaluation(0), staged_evaluation(2)  # batches of 2: the last one padded
@@ -220,6 +221,7 @@ def test_evaluation_in_batches_of_target_tasks_matches_one_call():
     assert_trees_close(batched, whole)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("impl", ["threefry2x32", "rbg"])
 def test_a_task_draws_the_same_in_any_batch_under_the_default_prng(impl):
     """Target tasks 1-2 evaluated in a batch of their own (padded to 4, as for 4 devices) get the
@@ -244,6 +246,7 @@ def test_a_task_draws_the_same_in_any_batch_under_the_default_prng(impl):
     assert same == (impl == "threefry2x32"), {m: (whole[m], part[m]) for m in ("PRE", "MWCNP")}
 
 
+@pytest.mark.slow
 def test_an_evaluation_resumes_from_the_batches_it_stored(tmp_path):
     """Batches saved with matching metadata are loaded; others (another identity, an unreadable
     file) are computed again; without a store or rollouts the returns are the same."""
@@ -291,6 +294,7 @@ def test_an_evaluation_resumes_from_the_batches_it_stored(tmp_path):
     assert_trees_close(summary["two"].physics, whole["two"].physics)
 
 
+@pytest.mark.slow
 def test_diverged_steps_are_counted_flagged_and_fail_the_run(tmp_path):
     env = DivergingLineEnv()
     evaluations = staged_evaluation(0)
@@ -331,6 +335,7 @@ def test_environments_without_a_guard_report_no_divergence():
     assert not LineEnv().diverged(obs, jnp.zeros((2, 3)), obs, jnp.ones((2, 3), bool)).any()
 
 
+@pytest.mark.slow
 def test_meta_training_counts_diverged_and_real_steps():
     cfg = NormlConfig(policy_hidden=(8,), advantage_hidden=(8,), tasks_per_iteration=2, rollouts_per_task=3)
     trainer = MetaTrainer(DivergingLineEnv(), cfg)

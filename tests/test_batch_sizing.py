@@ -44,6 +44,7 @@ def needed(size: int) -> int:
     return memory.needed_bytes(compiled, jax.devices())
 
 
+@pytest.mark.slow
 def test_a_fake_budget_shrinks_the_batches_and_keeps_the_results(tmp_path, monkeypatch):
     two, three = needed(2), needed(3)
     assert two < three
@@ -76,6 +77,7 @@ class RunsOutOfMemoryAbove:
         return self.evaluate(*args)
 
 
+@pytest.mark.slow
 def test_out_of_memory_goes_on_with_smaller_batches(tmp_path, monkeypatch):
     made = []
 
@@ -93,6 +95,7 @@ def test_out_of_memory_goes_on_with_smaller_batches(tmp_path, monkeypatch):
     assert len(list(tmp_path.glob("whole_tasks_*.ckpt"))) == 3
 
 
+@pytest.mark.slow
 def test_another_runtime_error_is_not_taken_for_lack_of_memory(monkeypatch):
     def failing_evaluator(*args, **kwargs):
         return RunsOutOfMemoryAbove(batch_evaluator(*args, **kwargs), 1, "INTERNAL: something else")

@@ -28,6 +28,7 @@ def quick_suite(out, *only: str, timeout: int) -> subprocess.CompletedProcess:
     )
 
 
+@pytest.mark.slow
 def test_the_quick_hallucination_benchmark_runs_and_writes_its_record(tmp_path):
     done = quick_suite(tmp_path, "hallucination", timeout=600)
     assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-3000:]

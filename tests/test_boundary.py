@@ -88,12 +88,17 @@ def test_the_boundary_names_a_backend_that_did_not_start(capsys, monkeypatch):
 # (module and arguments): every tool, each reaching the boundary before any file is read
 TOOLS = [
     ["experiments.point", "--preset", "quick"],
-    ["experiments", "cartpole", "--preset", "quick"],
-    ["experiments.report", "RUN"],
-    ["experiments.compare", "RUN", "RUN"],
-    ["experiments.render", "RUN"],
-    ["experiments.walker_imagination", "RUN"],
-    ["benchmarks.device_invariance"],
+    *(  # each a process of its own: the same check, in the slow step
+        pytest.param(tool, marks=pytest.mark.slow)
+        for tool in (
+            ["experiments", "cartpole", "--preset", "quick"],
+            ["experiments.report", "RUN"],
+            ["experiments.compare", "RUN", "RUN"],
+            ["experiments.render", "RUN"],
+            ["experiments.walker_imagination", "RUN"],
+            ["benchmarks.device_invariance"],
+        )
+    ),
 ]
 
 

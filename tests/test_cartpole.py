@@ -87,6 +87,7 @@ def test_termination_uses_the_true_angle(env):
     assert not bool(env.done_from_obs(jnp.array([0.0, 0.0, math.radians(19.5), 0.0])))
 
 
+@pytest.mark.slow
 def test_cnp_termination_head_learns_when_episodes_end(env):
     """Random-policy episodes end within tens of steps; the head must single out their ends."""
     ids = jnp.arange(0, 5000, 50)

@@ -40,6 +40,7 @@ def cnp_data(trained_state):
     return normalizer, train, held_out
 
 
+@pytest.mark.slow
 def test_held_out_nll_falls_during_training(cnp_data):
     normalizer, train, held_out = cnp_data
     trainer = CNPTrainer(CNP(2, 2, CFG))
@@ -108,6 +109,7 @@ def test_decoder_reads_one_latent_for_many_queries():
         np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-6)
 
 
+@pytest.mark.slow
 def test_bfloat16_compute_keeps_float32_parameters_and_losses(cnp_data):
     normalizer, train, _ = cnp_data
     f32, bf16 = CNP(2, 2, CFG), CNP(2, 2, dataclasses.replace(CFG, compute_dtype="bfloat16"))

@@ -62,6 +62,7 @@ def test_device_dataset_runs_cover_each_episode(episodes):
     assert np.asarray(data.run_length[0]).tolist() == [*episode_runs, 0, 0, 0]
 
 
+@pytest.mark.slow
 def test_one_step_setting_is_the_one_step_loss(episodes):
     normalizer, data = episodes
     cnp = CNP(OBS, ACT, CFG)
@@ -89,6 +90,7 @@ def test_one_step_setting_is_the_one_step_loss(episodes):
     jax.tree_util.tree_map(np.testing.assert_array_equal, a.model.net, b.model.net)
 
 
+@pytest.mark.slow
 def test_multi_step_loss_is_finite_and_adds_the_later_steps(episodes):
     normalizer, data = episodes
     cfg = dataclasses.replace(CFG, rollout_steps=3)

@@ -8,6 +8,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
 from subprocess_env import ROOT, subprocess_env
 
 from experiments import point
@@ -42,6 +43,7 @@ def test_the_cache_is_on_by_default_in_the_user_cache_folder(tmp_path):
     assert files and all(p.is_relative_to(Path(folder)) for p in files)
 
 
+@pytest.mark.slow
 def test_the_environment_variable_turns_it_off_and_a_named_folder_wins(tmp_path):
     folder, files = probe(tmp_path, MWCNP_JAX_COMPILATION_CACHE="off")
     assert folder == "None" and files == []

@@ -2,6 +2,7 @@
 
 import jax
 import jax.numpy as jnp
+import pytest
 
 from mwcnp_jax.adapt import EvalConfig, Evaluator
 from mwcnp_jax.cnp import CNP, CNPConfig, CNPTrainer, fit_normalizer, to_device_dataset
@@ -17,6 +18,7 @@ def counted(fn):
     return wrapped, count
 
 
+@pytest.mark.slow
 def test_meta_train_chunk_traces_once(point_trainer):
     run, count = counted(lambda s, k: point_trainer.run(s, k, 2))
     run = jax.jit(run)
@@ -26,6 +28,7 @@ def test_meta_train_chunk_traces_once(point_trainer):
     assert count["traces"] == 1 and int(state.iteration) == 6
 
 
+@pytest.mark.slow
 def test_cnp_chunk_and_evaluation_trace_once(point_env, tiny_norml, trained_state):
     state, _, log = trained_state
     flat = lambda x: x.reshape(-1, x.shape[2] * x.shape[3], *x.shape[4:])

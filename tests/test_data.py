@@ -192,6 +192,7 @@ def test_checkpoint_round_trip_and_corruption(tmp_path):
         load_checkpoint(path, tree)
 
 
+@pytest.mark.slow
 def test_meta_training_logs_every_kth_iteration_at_the_configured_precision(point_env, tiny_norml, tmp_path):
     """Logging every 4th of 8 iterations in chunks of 2 keeps exactly iterations 3 and 7, equal
     (within float16) to the same batches of a run that logs every iteration."""

@@ -107,6 +107,7 @@ def test_meta_step_logs_the_diagnostics_of_the_trained_state(trained_state, poin
         assert np.all((diagnostics[key] >= 0) & (diagnostics[key] <= 1)), key
 
 
+@pytest.mark.slow
 def test_meta_step_with_an_initial_policy_reports_the_cosine(point_trainer):
     state = point_trainer.init(jax.random.PRNGKey(0))
     run = jax.jit(lambda s, k, p0: point_trainer.run(s, k, 2, p0))

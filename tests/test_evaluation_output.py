@@ -5,12 +5,14 @@ import json
 import math
 
 import jax
+import pytest
 
 from benchmarks import evaluation_output
 from experiments import point
 from mwcnp_jax.methods import METHODS
 
 
+@pytest.mark.slow
 def test_batch_output_is_sized_from_the_evaluators_shapes(tmp_path):
     before = jax.config.jax_default_prng_impl
     record = evaluation_output.run(quick=True, out=tmp_path)

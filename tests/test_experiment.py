@@ -18,27 +18,13 @@ from pathlib import Path
 import jax
 import numpy as np
 import pytest
+from shared_run import TINY_POINT
 from subprocess_env import subprocess_env
 
 from experiments import point
 
 ROOT = Path(__file__).parents[1]
-TINY = [
-    "--preset",
-    "quick",
-    "--norml.n-iterations",
-    "40",
-    "--meta-chunk-iterations",
-    "20",
-    "--cnp.n-steps",
-    "100",
-    "--cnp.steps-per-chunk",
-    "50",
-    "--eval.n-seeds",
-    "2",
-    "--eval.n-eval-rollouts",
-    "4",
-]
+TINY = TINY_POINT  # the shared run's arguments (tests/shared_run.py)
 
 
 def run_in_process(capsys, argv) -> tuple[int, str]:
@@ -64,12 +50,9 @@ def run_point(args, **kwargs):
 
 
 @pytest.fixture(scope="module")
-def finished_run(tmp_path_factory):
-    out = tmp_path_factory.mktemp("point") / "run"
-    result = run_point([*TINY, "--out", str(out)])
-    assert result.returncode == 0, result.stderr[-3000:]
-    (out.parent / "stdout.txt").write_text(result.stdout)
-    return out
+def finished_run(point_run):
+    """The shared tiny run (conftest.point_run), built by a subprocess as a user starts it."""
+    return point_run
 
 
 def test_a_run_reports_its_table_folder_and_provenance(finished_run):
@@ -117,7 +100,7 @@ def test_quick_run_writes_the_results_contract(finished_run):
         }
         assert (
             row["n_tasks"] == 10
-            and row["n_seeds"] == 2
+            and row["n_seeds"] == 2 * 2  # training seeds x evaluation seeds
             and len(row["per_task"]) == len(row["per_task_std"]) == 10
         )
     for name in (
@@ -126,7 +109,8 @@ def test_quick_run_writes_the_results_contract(finished_run):
         "logs/run.log",
         "logs/meta_train.jsonl",
         "logs/cnp.jsonl",
-        "dataset/meta.json",
+        "dataset/seed_0/meta.json",  # one dataset per training seed
+        "dataset/seed_1/meta.json",
         "checkpoints/meta.ckpt",
         "checkpoints/cnp.ckpt",
         "figures/per_task_1-rollout.png",
@@ -137,11 +121,12 @@ def test_quick_run_writes_the_results_contract(finished_run):
         assert (finished_run / name).is_file(), name
     assert not (finished_run / "evaluation").exists()  # its batches are in results.json
     history = [json.loads(line) for line in (finished_run / "logs/meta_train.jsonl").read_text().splitlines()]
-    diagnosed = [row["iteration"] for row in history if "iteration" in row]
-    assert diagnosed == [0, 10, 20, 30, 39]  # every 10 iterations (the default) and the last
+    for seed in (0, 1):
+        diagnosed = [row["iteration"] for row in history if row.get("seed") == seed]
+        assert diagnosed == [0, 10, 20, 30, 39]  # every 10 iterations (the default) and the last
     assert sum("chunk" in row for row in history) == 2 and "step_norm/layer_0" in history[1]
     assert (finished_run / "figures/point_trajectories.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
-    meta = json.loads((finished_run / "dataset/meta.json").read_text())
+    meta = json.loads((finished_run / "dataset/seed_1/meta.json").read_text())
     assert meta["complete"] and meta["n_batches"] == 40 * 10 and meta["rollouts_per_batch"] == 10
 
 
@@ -346,6 +331,7 @@ def test_killed_run_resumes_to_the_same_results(finished_run, tmp_path):
     assert rows(out) == rows(finished_run)
 
 
+@pytest.mark.slow
 def test_interrupted_evaluation_resumes_from_its_stored_batches(capsys, finished_run, tmp_path, monkeypatch):
     """Interrupted after the evaluation, a run keeps its evaluated batches in ``evaluation/``;
     run again, it loads them, reports what the finished run reported, and removes them."""
@@ -377,6 +363,7 @@ def test_interrupted_evaluation_resumes_from_its_stored_batches(capsys, finished
     assert source == {"git": record["provenance"]["git"], "device": jax.devices()[0].device_kind}
 
 
+@pytest.mark.slow
 def test_evaluation_split_into_shares_finishes_with_the_results_of_one_process(
     capsys, finished_run, tmp_path
 ):
@@ -408,6 +395,7 @@ def test_evaluation_split_into_shares_finishes_with_the_results_of_one_process(
     assert rows(folders[0]) == rows(one_process)
 
 
+@pytest.mark.slow
 def test_evaluation_only_run_reuses_the_trained_models(capsys, finished_run, tmp_path):
     out = tmp_path / "mean_imagination"
     code, err = run_in_process(
@@ -452,7 +440,7 @@ def test_evaluation_only_run_into_its_own_source_is_refused_and_deletes_nothing(
     "args, message",
     [
         (["--cnp.n-steps", "50"], "cnp.n_steps differ"),
-        (["--seeds", "2"], "seeds differ"),
+        (["--seeds", "3"], "seeds differ"),
     ],
 )
 def test_evaluation_only_run_refuses_another_training_config(capsys, finished_run, tmp_path, args, message):
@@ -597,11 +585,11 @@ def test_evaluation_only_run_accepts_a_run_recorded_before_a_field_existed(finis
     del record["norml"]["sampler"]
     (old / "config.json").write_text(json.dumps(record))
     cfg = parse_config(PRESETS, [*TINY, "--out", str(tmp_path / "new")], prog="test")
-    meta_params, _, _, _ = load_trained(old, cfg, (0,))
+    meta_params, _, _, _ = load_trained(old, cfg, (0, 1))
     assert meta_params.policy is not None
     windowed = dataclasses.replace(cfg, norml=dataclasses.replace(cfg.norml, sampler="window"))
     with pytest.raises(RunFolderError, match="norml.sampler"):
-        load_trained(old, windowed, (0,))
+        load_trained(old, windowed, (0, 1))
 
 
 def test_readme_load_run_example(finished_run, capsys):
@@ -652,6 +640,7 @@ def test_a_finished_run_is_reopened_with_its_own_config(finished_run):
     assert training_fields(config_record(preset)) != training_fields(recorded)  # TINY differs from paper
 
 
+@pytest.mark.slow
 def test_cnp_precision_trains_both_dtypes_beside_a_finished_run(finished_run, tmp_path):
     """``benchmarks.cnp_precision`` trains on the run's dataset in a scratch folder: both dtypes
     are recorded, and the run folder is left as it was."""

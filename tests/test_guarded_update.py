@@ -115,7 +115,9 @@ def test_packed_gather_draws_the_library_batch(walker_dims_batch):
     assert leaves_equal(packed, batch)
 
 
-@pytest.mark.parametrize("remat", [None, *bench.REMAT_POLICIES])
+@pytest.mark.parametrize(
+    "remat", [None, *(pytest.param(p, marks=pytest.mark.slow) for p in bench.REMAT_POLICIES)]
+)
 def test_library_variant_step_is_the_trainer_step(walker_dims_batch, remat):
     """The packed gather, recomputed activations or not, takes the trainer's step."""
     trainer, state, data, _ = walker_dims_batch

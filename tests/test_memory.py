@@ -41,6 +41,7 @@ def test_a_program_larger_than_the_free_memory_is_refused_with_its_estimate(monk
     check_memory(fn, args, "the product", "use less")  # fits
 
 
+@pytest.mark.slow
 def test_a_meta_iteration_that_cannot_fit_is_refused_before_it_runs(capsys, tmp_path, monkeypatch):
     monkeypatch.setattr(memory, "host_available_bytes", lambda: 2**14)
     out = tmp_path / "run"

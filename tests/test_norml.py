@@ -169,6 +169,7 @@ def test_dr_trains_the_policy_alone(point_env, batches):
     assert norm(grads.advantage) == norm(grads.inner_lr) == norm(grads.offset) == 0.0
 
 
+@pytest.mark.slow
 def test_maml_step_learns_the_inner_rate_and_leaves_psi(point_env):
     """One whole MAML meta-iteration (learned per-parameter inner rates, no offset): the rates
     and theta move; A_psi, which MAML never reads, keeps its initial values."""

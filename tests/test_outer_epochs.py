@@ -66,6 +66,7 @@ def test_one_step_is_the_reference_adam_step_on_the_policy_gradient(point_env, t
     assert update.metrics == {}
 
 
+@pytest.mark.slow
 def test_the_surrogate_at_ratio_one_gives_the_policy_gradient_step(point_env, tiny_norml, iteration_batches):
     """One epoch of the clipped surrogate from the sampling policy is the policy-gradient step: the
     ratio is 1, nothing is clipped and its gradient is the score-function one (compared through
@@ -93,6 +94,7 @@ def _clipped_cfg(tiny_norml, **changes):
     return dataclasses.replace(tiny_norml, outer_epochs=4, outer_lr=0.05, **changes)
 
 
+@pytest.mark.slow
 def test_later_epochs_move_the_ratio_and_clip(point_env, tiny_norml, iteration_batches):
     state, inner, outer, adapted = iteration_batches
     cfg = _clipped_cfg(tiny_norml, outer_minibatches=3)
@@ -112,6 +114,7 @@ def test_later_epochs_move_the_ratio_and_clip(point_env, tiny_norml, iteration_b
     assert np.abs(_flat(update.params.advantage) - _flat(start.params.advantage)).max() > 0
 
 
+@pytest.mark.slow
 def test_the_kl_target_stops_the_remaining_steps(point_env, tiny_norml, iteration_batches):
     state, inner, outer, adapted = iteration_batches
     cfg = _clipped_cfg(tiny_norml, target_kl=1e-9)
@@ -164,6 +167,7 @@ def test_schedules_span_the_run_after_the_warmup(schedule):
     assert summed_outer_lr(no_warmup)[0] == pytest.approx(first_iteration)
 
 
+@pytest.mark.slow
 def test_meta_training_logs_convergence_and_surrogate_metrics(point_env, tiny_norml):
     cfg = dataclasses.replace(tiny_norml, outer_epochs=2, n_iterations=3)
     trainer = MetaTrainer(point_env, cfg)

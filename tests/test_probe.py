@@ -7,8 +7,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from shared_run import copy_run
 
-from experiments import point
 from experiments import probe as probe_cli
 from mwcnp_jax.envs.cartpole import CartpoleEnv
 from mwcnp_jax.envs.point import PointEnv
@@ -23,60 +23,11 @@ from mwcnp_jax.probe import (
 )
 from mwcnp_jax.runs import Run, load_run
 
-# A point run whose outer rate is so small that meta-training leaves theta at theta_0 (to
-# float32 precision): its checkpoint holds the parameters meta-training started from.
-FROZEN = [
-    "--preset",
-    "quick",
-    "--seed",
-    "3",
-    "--seeds",
-    "2",
-    "--norml.outer-lr",
-    "1e-30",
-    "--norml.n-iterations",
-    "2",
-    "--norml.tasks-per-iteration",
-    "2",
-    "--norml.rollouts-per-task",
-    "2",
-    "--norml.log-rollouts-per-phase",
-    "1",
-    "--meta-chunk-iterations",
-    "2",
-    "--cnp.n-steps",
-    "4",
-    "--cnp.steps-per-chunk",
-    "4",
-    "--eval.n-seeds",
-    "1",
-    "--eval.n-eval-rollouts",
-    "2",
-    "--eval.n-adaptation-rollouts",
-    "2",
-]
 
-
-@pytest.fixture(scope="module")
-def frozen_run(tmp_path_factory):
-    out = tmp_path_factory.mktemp("probe") / "run"
-    point.main([*FROZEN, "--out", str(out)])
-    return out
-
-
-@pytest.fixture(scope="module")
-def moving_run(tmp_path_factory):
-    """The same tiny run at the quick preset's outer rate: theta moves away from theta_0."""
-    out = tmp_path_factory.mktemp("probe") / "moving"
-    point.main(
-        [
-            *FROZEN[: FROZEN.index("--norml.outer-lr")],
-            *FROZEN[FROZEN.index("--norml.outer-lr") + 2 :],
-            "--out",
-            str(out),
-        ]
-    )
-    return out
+@pytest.fixture
+def run_copy(point_run, tmp_path):
+    """A writable copy of the shared tiny run (training seeds 0 and 1; tests/shared_run.py)."""
+    return copy_run(point_run, tmp_path / "run")
 
 
 def _close(a, b, atol=1e-6):
@@ -85,35 +36,38 @@ def _close(a, b, atol=1e-6):
     )
 
 
-def test_rebuilt_theta_0_is_what_meta_training_started_from(frozen_run):
-    run = load_run(frozen_run)
-    assert run.config["prng_impl"] == "threefry2x32"  # the experiments' default
-    initial = _rebuilt(run, "threefry2x32", (3, 4))
-    assert _close(initial, run.meta_params.policy)
-    # the check can fail: another training seed, or another PRNG, gives other parameters
-    assert not _close(_rebuilt(run, "threefry2x32", (4, 5)), run.meta_params.policy)
-    assert not _close(_rebuilt(run, "rbg", (3, 4)), run.meta_params.policy)
-
-
-def test_rebuilt_theta_0_gives_the_logged_distances_moved(moving_run):
+def test_rebuilt_theta_0_gives_the_logged_distances_moved(point_run):
     """``moved_rms`` / ``moved_max`` of each seed's last logged row are theta - theta_0 with the
-    theta_0 meta-training used; the rebuilt one gives the same, and results.md shows them."""
-    run = load_run(moving_run)
-    initial = _rebuilt(run, run.config["prng_impl"], (3, 4))
-    rows = [json.loads(line) for line in (moving_run / "logs" / "meta_train.jsonl").read_text().splitlines()]
-    last = {r["seed"]: r for r in rows if r.get("iteration") == 1}
+    theta_0 meta-training used; the rebuilt one gives the same, and results.md shows them. Another
+    training seed or another PRNG rebuilds other parameters, which the logged distances refuse."""
+    run = load_run(point_run)
+    assert run.config["prng_impl"] == "threefry2x32"  # the experiments' default
+    rows = [json.loads(line) for line in (point_run / "logs" / "meta_train.jsonl").read_text().splitlines()]
+    last_iteration = max(r["iteration"] for r in rows if "iteration" in r)
+    last = {r["seed"]: r for r in rows if r.get("iteration") == last_iteration}
     from mwcnp_jax.diagnostics import flat_groups
 
-    moved = flat_groups(jax.tree_util.tree_map(np.subtract, run.meta_params.policy, initial), batch_dims=1)
-    assert set(moved) == {"layer_0", "layer_1", "layer_2", "log_std"}
-    for i, seed in enumerate((3, 4)):
-        for group, values in moved.items():
-            rms, top = np.sqrt(np.mean(values[i] ** 2)), np.max(np.abs(values[i]))
-            assert rms > 1e-4
-            assert np.isclose(rms, last[seed][f"moved_rms/{group}"], rtol=1e-4)
-            assert np.isclose(top, last[seed][f"moved_max/{group}"], rtol=1e-4)
-    table = (moving_run / "results.md").read_text()
-    assert "Convergence (logs/meta_train.jsonl" in table and "seed 4 (iteration 1): layer_0" in table
+    def moved(seeds, prng_impl="threefry2x32"):
+        initial = _rebuilt(run, prng_impl, seeds)
+        delta = jax.tree_util.tree_map(np.subtract, run.meta_params.policy, initial)
+        return flat_groups(delta, batch_dims=1)
+
+    def matches_log(groups):
+        return all(
+            np.isclose(np.sqrt(np.mean(values[i] ** 2)), last[seed][f"moved_rms/{group}"], rtol=1e-4)
+            and np.isclose(np.max(np.abs(values[i])), last[seed][f"moved_max/{group}"], rtol=1e-4)
+            for i, seed in enumerate((0, 1))
+            for group, values in groups.items()
+        )
+
+    groups = moved((0, 1))
+    assert set(groups) == {"layer_0", "layer_1", "layer_2", "log_std"}
+    assert all(np.sqrt(np.mean(v**2)) > 1e-4 for v in groups.values())  # theta moved
+    assert matches_log(groups)
+    assert not matches_log(moved((1, 2))) and not matches_log(moved((0, 1), "rbg"))  # the check can fail
+    table = (point_run / "results.md").read_text()
+    assert "Convergence (logs/meta_train.jsonl" in table
+    assert f"seed 1 (iteration {last_iteration}): layer_0" in table
     assert "Offset: OFFSET - PRE (1-rollout)" in table
 
 
@@ -197,18 +151,17 @@ def test_probe_of_a_cartpole_run_scores_every_policy_and_reads_its_gains():
         probe(run, "post_update_return", initial, [0], (1.0, 2.0, 2.0))
 
 
-def test_probe_command_on_a_finished_run_writes_its_table(frozen_run, capsys):
-    probe_cli.main([str(frozen_run), "--scales", "1", "2", "--tasks", "3", "--rollouts", "2", "--seeds", "4"])
+def test_probe_command_on_a_finished_run_writes_its_table(run_copy, capsys):
+    probe_cli.main([str(run_copy), "--scales", "1", "2", "--tasks", "3", "--rollouts", "2", "--seeds", "1"])
     printed = capsys.readouterr().out
-    record = json.loads((frozen_run / "probe" / "probe.json").read_text())
-    assert (frozen_run / "probe" / "probe.md").read_text().rstrip() in printed
-    assert record["metric"] == "post_update_loss" and record["train_seeds"] == [4]
+    record = json.loads((run_copy / "probe" / "probe.json").read_text())
+    assert (run_copy / "probe" / "probe.md").read_text().rstrip() in printed
+    assert record["metric"] == "post_update_loss" and record["train_seeds"] == [1]
     assert record["gains"] is None and "Local gains" not in printed
     loss = {r["policy"]: r["per_train_seed"][0] for r in record["rows"]}
     assert set(loss) == {"k = 1", "k = 2", "theta + e"} and all(v > 0 for v in loss.values())
-    # theta is theta_0 in this run, so the extrapolations score alike
-    assert loss["k = 2"] == pytest.approx(loss["k = 1"], rel=1e-5)
-    assert "| k = 2 |" in printed and "Stopped short: no seed" in printed
+    assert loss["k = 2"] != loss["k = 1"]  # theta moved from theta_0 in this run
+    assert "| k = 2 |" in printed and "Stopped short:" in printed
 
 
 @pytest.mark.parametrize(
@@ -221,8 +174,8 @@ def test_probe_command_on_a_finished_run_writes_its_table(frozen_run, capsys):
         (["{run}", "--tasks", "0"], 2, "must be positive"),
     ],
 )
-def test_probe_command_refuses_bad_input_in_one_line(frozen_run, tmp_path, capsys, args, status, message):
-    argv = [a.format(run=frozen_run, missing=tmp_path / "nowhere") for a in args]
+def test_probe_command_refuses_bad_input_in_one_line(point_run, tmp_path, capsys, args, status, message):
+    argv = [a.format(run=point_run, missing=tmp_path / "nowhere") for a in args]
     with pytest.raises(SystemExit) as exit_:
         probe_cli.main(argv)
     assert exit_.value.code == status

@@ -4,6 +4,8 @@ import math
 import re
 from pathlib import Path
 
+import pytest
+
 ROOT = Path(__file__).parents[1]
 PAGES = (ROOT / "README.md", *sorted((ROOT / "docs").glob("*.md")))
 
@@ -38,6 +40,7 @@ def test_readme_example_runs(capsys):
     assert before <= 0 and after <= 0  # the point's reward is minus its distance to the goal
 
 
+@pytest.mark.slow
 def test_research_example_runs(capsys):
     run_example("research")
     printed = capsys.readouterr().out.split("\n")

@@ -11,32 +11,14 @@ import pytest
 from subprocess_env import ROOT, subprocess_env
 from test_readme_example import example_block, run_example
 
-from experiments import point
 
-# A tiny point run: what the evaluation recipe reads.
-TINY_RUN = [
-    "--preset",
-    "quick",
-    "--norml.n-iterations",
-    "20",
-    "--meta-chunk-iterations",
-    "20",
-    "--cnp.n-steps",
-    "50",
-    "--cnp.steps-per-chunk",
-    "50",
-    "--eval.n-seeds",
-    "1",
-    "--eval.n-eval-rollouts",
-    "2",
-]
-
-
+@pytest.mark.slow
 def test_add_environment(capsys):
     run_example("add_environment")
     assert capsys.readouterr().out.strip() == "(3,) (3, 4, 10, 10, 1)"
 
 
+@pytest.mark.slow
 def test_own_dataset(tmp_path, monkeypatch, capsys):
     monkeypatch.chdir(tmp_path)  # the recipe writes runs/my_dataset
     run_example("own_dataset")
@@ -57,12 +39,8 @@ def test_seeds_and_devices():
     assert result.stdout.strip() == "4 (2,)"
 
 
-@pytest.mark.slow
-def test_evaluate_run(tmp_path, capsys):
-    out = tmp_path / "point"
-    point.main([*TINY_RUN, "--out", str(out)])
-    capsys.readouterr()
-    run_example("evaluate_run", {'"runs/point"': repr(str(out))})
+def test_evaluate_run(point_run, capsys):
+    run_example("evaluate_run", {'"runs/point"': repr(str(point_run))})
     rows = dict(line.split() for line in capsys.readouterr().out.strip().splitlines())
     assert {"PRE", "NORML-1", "MWCNP", "ORACLE"} <= set(rows)
     assert all(float(loss) >= 0 for loss in rows.values())  # the point's loss: minus a return <= 0

@@ -161,6 +161,7 @@ def test_unknown_norml_config_is_one_line_usage_error(capsys, presets, name, mes
     assert len(err) == 1 and message in err[0]
 
 
+@pytest.mark.slow
 def test_imagined_rollouts_as_long_as_the_real_data(point_env):
     cfg = REFERENCE_CONFIGS["point_norml"]
     params = jax.jit(MetaTrainer(point_env, cfg).init)(jax.random.PRNGKey(0)).params

@@ -54,6 +54,7 @@ print("STILL", float(np.abs(pixels[0][:, 96:].astype(int) - pixels[-1][:, 96:]).
 """
 
 
+@pytest.mark.slow
 def test_offscreen_frames_of_three_rollouts_become_a_gif(tmp_path):
     env = subprocess_env()
     env.setdefault("MUJOCO_GL", "egl")

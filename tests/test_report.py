@@ -148,6 +148,7 @@ def test_compare_prints_b_minus_a_per_method(tmp_path):
     assert any(line.startswith("1-rollout NORML-1: B - A +0.00") for line in lines)
 
 
+@pytest.mark.slow
 def test_compare_refuses_runs_on_other_tasks_and_missing_results(tmp_path):
     a = _write_run(tmp_path / "a", [1.0, 2.0, 3.0])
     other = _write_run(tmp_path / "other", [1.0, 2.0, 3.0], task_ids=(5, 6, 7))

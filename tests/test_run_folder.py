@@ -173,7 +173,14 @@ def test_an_empty_or_ambiguous_output_path_is_refused(capsys, tmp_path, monkeypa
     assert list(work.iterdir()) == [] and sorted(p.name for p in tmp_path.iterdir()) == ["work"]
 
 
-@pytest.mark.parametrize("platforms", ["tpu", "nosuchplatform", "cuda"])
+@pytest.mark.parametrize(
+    "platforms",
+    [
+        pytest.param("tpu", marks=pytest.mark.slow),
+        pytest.param("nosuchplatform", marks=pytest.mark.slow),
+        "cuda",
+    ],
+)
 def test_a_missing_or_unknown_accelerator_writes_nothing(tmp_path, platforms):
     out = tmp_path / "run"
     env = subprocess_env(JAX_PLATFORMS=platforms)

@@ -56,6 +56,7 @@ print(json.dumps(out))
 """
 
 
+@pytest.mark.slow
 def test_task_axis_is_sharded_and_matches_one_device():
     result = subprocess.run(
         [sys.executable, "-c", SHARDED_STEP],

@@ -3,9 +3,12 @@ compile time summed from ``jax.monitoring`` events."""
 
 import json
 
+import pytest
+
 from benchmarks import suite_compiles
 
 
+@pytest.mark.slow
 def test_each_test_gets_its_wall_and_compile_time(tmp_path):
     record = suite_compiles.run(True, tmp_path, ["tests/test_point_env.py"])
     assert record["pytest_exit"] == 0 and "3 passed" in record["pytest_summary"]

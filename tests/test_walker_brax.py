@@ -170,6 +170,7 @@ def test_compat_device_put_replicated():
     np.testing.assert_array_equal(out["a"].addressable_shards[0].data.squeeze(0), np.arange(3.0))
 
 
+@pytest.mark.slow
 def test_ppo_runs():
     from brax.training.agents.ppo import train as ppo
 

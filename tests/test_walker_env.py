@@ -132,6 +132,7 @@ def test_reset_and_observation_layout(tasks):
     np.testing.assert_array_equal(ENV.observe(big)[8:], np.clip(np.arange(9.0) * 5 - 20, -10, 10))
 
 
+@pytest.mark.slow
 def test_parity_converged_solver(tasks, native):
     params, state, _, actions = tasks
     result = jax.jit(jax.vmap(lambda s, p, a: scan_rollout(CONVERGED_ENV, s, p, a)))(state, params, actions)
@@ -143,6 +144,7 @@ def test_parity_converged_solver(tasks, native):
     np.testing.assert_allclose(result.reward, reward, rtol=0, atol=CONVERGED_TOL["qpos"] / ENV.dt)
 
 
+@pytest.mark.slow
 def test_parity_fast_solver_one_step(tasks, native, batched_step):
     params, _, _, actions = tasks
     before, after = native
@@ -160,6 +162,7 @@ def test_parity_fast_solver_one_step(tasks, native, batched_step):
     assert error_qpos.max() < FAST_MAX_TOL["qpos"] and error_qvel.max() < FAST_MAX_TOL["qvel"]
 
 
+@pytest.mark.slow
 def test_vmap_equals_loop(tasks, fast_rollouts):
     params, state, _, actions = tasks
     single = jax.jit(lambda s, p, a: scan_rollout(ENV, s, p, a))
@@ -172,6 +175,7 @@ def test_vmap_equals_loop(tasks, fast_rollouts):
             np.testing.assert_allclose(leaf_one[:5], leaf_all[i, :5], rtol=1e-4, atol=1e-3)
 
 
+@pytest.mark.slow
 def test_outputs_finite_reward_and_done(tasks, fast_rollouts):
     params, state, _, actions = tasks
     result = fast_rollouts
@@ -193,6 +197,7 @@ def test_outputs_finite_reward_and_done(tasks, fast_rollouts):
     assert np.median(gap) < 0.05 and gap.max() < 1.0
 
 
+@pytest.mark.slow
 def test_diverged_step_ends_episode_with_finite_outputs(tasks, batched_step):
     params, state, _, actions = tasks
     n = actions.shape[0]
@@ -212,6 +217,7 @@ def test_diverged_step_ends_episode_with_finite_outputs(tasks, batched_step):
     assert result.done[0] and result.reward[0] == 0.0
 
 
+@pytest.mark.slow
 def test_invweight0_recompute_matches_mj_setconst():
     params = take(ENV.task_params(jnp.array([3])), 0)
     model = jax.jit(WalkerEnv(invweight="recompute", backend="mjx").engine.task_model)(
@@ -252,6 +258,7 @@ print(jax.jit(lambda x: model.opt.timestep * x + model.stat.meanmass)(x))
 """
 
 
+@pytest.mark.slow
 def test_nominal_model_first_built_under_pmap_works_with_another_mesh():
     env = subprocess_env(2)
     result = subprocess.run(

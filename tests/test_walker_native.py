@@ -150,6 +150,7 @@ def test_converged_solver_matches_mjx(tasks):
     np.testing.assert_array_equal(native.done, mjx.done)
 
 
+@pytest.mark.slow
 def test_fast_solver_matches_mjx_one_step(tasks, native_fast):
     """Default (fast) settings: every step of the native trajectory re-run by both backends."""
     params, state, actions = tasks
@@ -196,6 +197,7 @@ def test_pipeline_nested_vmap_is_one_call_per_step(tasks):
             np.testing.assert_array_equal(a, b[i, r])
 
 
+@pytest.mark.slow
 def test_meta_trainer_step_runs_on_native():
     env = WalkerEnv(backend="mujoco", horizon=10)
     trainer = MetaTrainer(env, TINY_NORML)

@@ -150,6 +150,7 @@ def test_batched_windows_vmap_over_tasks():
     np.testing.assert_array_equal(jax.vmap(mean_episode_length)(batch), [3, 4, 10])
 
 
+@pytest.mark.slow
 def test_meta_training_step_with_the_window_sampler():
     from mwcnp_jax.envs.cartpole import CartpoleEnv
 
@@ -166,6 +167,7 @@ def test_meta_training_step_with_the_window_sampler():
         NormlConfig(sampler="windows")
 
 
+@pytest.mark.slow
 def test_evaluation_adapts_oracle_from_windows_and_the_others_from_the_first_episode():
     """ORACLE's real rollouts are windows; NORML-1's and the CNP's context is the first episode
     of the first window, cut to the context size."""

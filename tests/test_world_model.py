@@ -10,7 +10,6 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from experiments import point
 from experiments import world_model as world_model_cli
 from mwcnp_jax.cnp import CNPModel, Normalizer, clip_to_support
 from mwcnp_jax.envs.point import OBS_SCALE, point_dynamics
@@ -23,7 +22,6 @@ from mwcnp_jax.world_model import (
     one_step_scores,
     open_loop_errors,
 )
-from tests.test_experiment import TINY
 
 PHI = 0.7
 Z_SHIFT = jnp.array([0.5, 1.5])  # the known one-step z of the fake model, per component
@@ -103,23 +101,20 @@ def test_episode_lengths_and_clipping_to_the_data(rollout, model):
     np.testing.assert_array_equal(np.asarray(clip_to_support(model, obs, 0.0)), np.asarray(obs))
 
 
-@pytest.fixture(scope="module")
-def tiny_run(tmp_path_factory):
-    out = tmp_path_factory.mktemp("world_model") / "run"
-    point.main([*TINY, "--out", str(out)])  # a run's failure exits (SystemExit)
-    return out
-
-
-def test_the_command_writes_the_report_of_a_finished_run(tiny_run, capsys):
-    out = tiny_run / "wm"
+def test_the_command_writes_the_report_of_a_finished_run(point_run, tmp_path, capsys):
+    out = tmp_path / "wm"
     world_model_cli.main(
-        [str(tiny_run), "--tasks", "2", "--rollouts", "2", "--noises", "1", "0", "--out", str(out)]
+        [str(point_run), "--tasks", "2", "--rollouts", "2", "--noises", "1", "0", "--out", str(out)]
     )
     printed = capsys.readouterr().out
     assert sorted(p.name for p in out.iterdir()) == sorted(world_model_cli.FILES)
     record = json.loads((out / "world_model.json").read_text())
     assert record["ks"] == [1, 5, 10]  # 20 and 100 capped at the point agent's horizon 10
-    assert record["open_loop_samples"] == [2 * 2 * 10, 2 * 2 * 6, 2 * 2 * 1]  # tasks x rollouts x starts
+    assert record["open_loop_samples"] == [
+        2 * 2 * 2 * 10,
+        2 * 2 * 2 * 6,
+        2 * 2 * 2 * 1,
+    ]  # seeds x tasks x rollouts x starts
     assert all(0 <= c <= 1 for group in record["coverage"].values() for c in group.values())
     assert record["held_out_coverage_at_fitted_scale"]["scale"] > 0  # fitted on task 0, tested on 1
     assert record["episode_length"]["real"]["mean"] == 10  # no early end in the point task
