@@ -22,7 +22,7 @@ import jax
 import numpy as np
 
 from benchmarks import common
-from experiments.learning_curves import read_rows
+from mwcnp_jax.convergence import read_meta_train_log
 from mwcnp_jax.envs.cartpole import CartpoleEnv
 from mwcnp_jax.envs.point import PointEnv
 from mwcnp_jax.norml import REFERENCE_CONFIGS, MetaTrainer
@@ -57,7 +57,7 @@ def time_iteration(env, cfg, repeats: int) -> dict:
 
 def time_to_return(run: Path, target: float) -> dict:
     """Meta-training seconds of ``run`` until its seed-mean post-update return reaches ``target``."""
-    per_iteration, chunks = read_rows(run)
+    per_iteration, chunks = read_meta_train_log(run)
     chunk_iterations = json.loads((run / "config.json").read_text())["meta_chunk_iterations"]
     seconds = np.cumsum([c["seconds"] for c in chunks])
     by_iteration: dict[int, list[float]] = {}

@@ -19,16 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from experiments.cli import entry_point
-
-
-def read_rows(run: Path) -> tuple[list[dict], list[dict]]:
-    """A run's per-iteration rows ``{iteration, seed, ...}`` and chunk rows ``{chunk, ...}``."""
-    logs = run / "logs"
-    path = (
-        logs / "meta_train.jsonl" if (logs / "meta_train.jsonl").exists() else logs / "learning_curve.jsonl"
-    )
-    rows = [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
-    return [r for r in rows if "iteration" in r], [r for r in rows if "chunk" in r]
+from mwcnp_jax.convergence import read_meta_train_log
 
 
 def steps_per_iteration(run: Path, chunks: list[dict], seeds: int) -> float | None:
@@ -70,7 +61,7 @@ def main(argv: Sequence[str] | None = None) -> None:
     per_step = []
     for color, (run, label) in enumerate(zip(args.runs, labels, strict=True)):
         try:
-            rows, chunks = read_rows(run)
+            rows, chunks = read_meta_train_log(run)
             iterations, values = curves(rows, args.metric)
         except (OSError, KeyError, ValueError) as err:
             sys.exit(f"error: cannot read the meta-training log of {run}: {err}")

@@ -27,7 +27,7 @@ from typing import IO
 import numpy as np
 
 from experiments.cli import entry_point
-from experiments.learning_curves import read_rows
+from mwcnp_jax.convergence import read_meta_train_log
 
 SCALES: dict[str, tuple[str, ...]] = {
     "point": ("--preset", "paper", "--cnp.n-steps", "1000", "--cnp.steps-per-chunk", "500"),
@@ -128,7 +128,7 @@ def summarise(out: Path, names: Sequence[str], flags: dict[str, tuple[str, ...]]
             continue
         record[name] = {
             "flags": list(flags[name]),
-            "meta_train_end": learning_curve_end(read_rows(run)[0]),
+            "meta_train_end": learning_curve_end(read_meta_train_log(run)[0]),
             "methods": method_means(run),
         }
     return record

@@ -29,24 +29,11 @@ from pathlib import Path
 import numpy as np
 
 from experiments.cli import entry_point
+from experiments.outer_search import SCALES
 
 SEARCH_SCALE = (
-    "--preset",
-    "h200",
-    "--env.horizon",
-    "200",
-    "--norml.n-iterations",
-    "60",
-    "--meta-chunk-iterations",
-    "20",
-    "--env.num-target-tasks",
-    "20",
-    "--eval.n-seeds",
-    "2",
-    "--cnp.n-steps",
-    "1000",
-    "--cnp.steps-per-chunk",
-    "500",
+    *SCALES["walker"],  # the h200 preset, 20 target tasks, 2 evaluation seeds, a 1000-step CNP
+    *("--norml.n-iterations", "60", "--meta-chunk-iterations", "20", "--cnp.steps-per-chunk", "500"),
 )
 FIXED_3E5 = ("--norml.inner-lr", "3e-5", "--norml.no-learn-inner-lr")
 CANDIDATES: dict[str, tuple[str, ...]] = {
@@ -61,8 +48,9 @@ CANDIDATES: dict[str, tuple[str, ...]] = {
 
 def last_diagnostics(out: Path) -> dict:
     """The last per-iteration diagnostics row of a run's ``logs/meta_train.jsonl`` (first seed)."""
-    rows = [json.loads(line) for line in (out / "logs" / "meta_train.jsonl").read_text().splitlines()]
-    return [row for row in rows if "iteration" in row][-1]
+    from mwcnp_jax.convergence import read_meta_train_log
+
+    return read_meta_train_log(out)[0][-1]
 
 
 def by_group(row: dict, quantity: str) -> dict[str, float]:

@@ -13,11 +13,25 @@ each seed's last row; rows without them (runs logged before they existed) give n
 
 from __future__ import annotations
 
+import json
 from collections.abc import Sequence
+from pathlib import Path
 
 MOVED = ("moved_rms", "moved_max")
 PER_EPOCH = ("clip_fraction", "approx_kl")
 OFFSET_COS = "offset_cos_meta_update"
+
+
+def read_meta_train_log(run: Path) -> tuple[list[dict], list[dict]]:
+    """A run folder's meta-training log -> (per-iteration rows ``{iteration, seed, ...}``, chunk
+    rows ``{chunk, ...}``), from ``logs/meta_train.jsonl``, or from ``logs/learning_curve.jsonl``
+    where only that reduced copy is kept. FileNotFoundError when the run has neither."""
+    logs = run / "logs"
+    path = (
+        logs / "meta_train.jsonl" if (logs / "meta_train.jsonl").exists() else logs / "learning_curve.jsonl"
+    )
+    rows = [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
+    return [r for r in rows if "iteration" in r], [r for r in rows if "chunk" in r]
 
 
 def last_rows(history: Sequence[dict]) -> dict[int, dict]:

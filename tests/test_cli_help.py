@@ -57,7 +57,7 @@ def test_fixed_choices_are_listed(capsys, monkeypatch):
     monkeypatch.setenv("COLUMNS", "100")
     text = help_text(capsys, point.main)
     for listed in (
-        "--preset {paper,quick}",
+        "--preset {paper,tuned,quick}",
         "--norml.variant {norml,maml,dr}",
         "--norml.policy-activation {tanh,relu,identity}",
         "--prng-impl {threefry2x32,rbg,unsafe_rbg}",

@@ -5,6 +5,7 @@ import json
 import pytest
 
 from experiments import learning_curves, outer_search
+from mwcnp_jax.convergence import read_meta_train_log
 
 
 def _write_run(folder, returns_per_seed, chunk_iterations=2, real_steps=40):
@@ -21,7 +22,7 @@ def _write_run(folder, returns_per_seed, chunk_iterations=2, real_steps=40):
 
 def test_the_curve_end_flags_a_return_still_rising(tmp_path):
     _write_run(tmp_path, [[float(i) for i in range(50)], [10.0] * 50])
-    ends = outer_search.learning_curve_end(learning_curves.read_rows(tmp_path)[0])
+    ends = outer_search.learning_curve_end(read_meta_train_log(tmp_path)[0])
     assert ends["0"]["rising"] and ends["0"]["end"] == pytest.approx(47.0)
     assert not ends["1"]["rising"] and ends["1"]["rise_last_fifth"] == pytest.approx(0.0, abs=1e-9)
 
@@ -29,7 +30,7 @@ def test_the_curve_end_flags_a_return_still_rising(tmp_path):
 def test_learning_curves_draw_runs_against_environment_steps(tmp_path):
     _write_run(tmp_path / "a", [[1.0, 2.0, 3.0], [2.0, 3.0, 4.0]])
     _write_run(tmp_path / "b", [[1.0, 1.0, 1.0]])
-    rows, chunks = learning_curves.read_rows(tmp_path / "a")
+    rows, chunks = read_meta_train_log(tmp_path / "a")
     assert learning_curves.steps_per_iteration(tmp_path / "a", chunks, 2) == pytest.approx(10.0)
     iterations, values = learning_curves.curves(rows, "post_update_return")
     assert values.shape == (2, 3) and list(iterations) == [0, 1, 2]
