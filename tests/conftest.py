@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import dataclasses
 import os
+import shutil
 import tempfile
 from pathlib import Path
 
@@ -60,9 +61,17 @@ def trained_state(point_trainer):
 
 
 def _shared_folder(config) -> Path:
-    """A folder of this test run that every pytest-xdist worker of it names alike."""
-    uid = config.workerinput["testrunuid"] if hasattr(config, "workerinput") else f"main-{os.getpid()}"
-    return Path(tempfile.gettempdir()) / f"mwcnp-tests-{uid}" / "shared_point_run"
+    """A folder of this test run that every pytest-xdist worker of it names alike: beside the
+    workers' own temporary folders, in the run's base temporary folder (which pytest removes
+    with its older runs'); one of its own without xdist, removed when the session ends."""
+    if hasattr(config, "workerinput") and config.option.basetemp:
+        return Path(config.option.basetemp).parent / "shared_point_run"
+    return Path(tempfile.gettempdir()) / f"mwcnp-tests-{os.getpid()}" / "shared_point_run"
+
+
+def pytest_sessionfinish(session):
+    if not hasattr(session.config, "workerinput"):
+        shutil.rmtree(_shared_folder(session.config).parent, ignore_errors=True)
 
 
 def pytest_collection_finish(session):
