@@ -30,6 +30,7 @@ import numpy as np
 
 from experiments.cli import entry_point
 from experiments.outer_search import SCALES
+from mwcnp_jax.convergence import read_meta_train_log
 
 SEARCH_SCALE = (
     *SCALES["walker"],  # the h200 preset, 20 target tasks, 2 evaluation seeds, a 1000-step CNP
@@ -48,8 +49,6 @@ CANDIDATES: dict[str, tuple[str, ...]] = {
 
 def last_diagnostics(out: Path) -> dict:
     """The last per-iteration diagnostics row of a run's ``logs/meta_train.jsonl`` (first seed)."""
-    from mwcnp_jax.convergence import read_meta_train_log
-
     return read_meta_train_log(out)[0][-1]
 
 
